@@ -1,0 +1,44 @@
+# Two commands: `make run` (set up, migrate, load the demo, serve) and `make test`.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+PIPC := $(PIP) install -q -c constraints.txt
+
+.PHONY: run test setup setup-dev serve controller bench lint format clean pose-model
+
+$(VENV)/.run: pyproject.toml constraints.txt
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	# torch first, pinned to the CPU wheel on disk; everything else under the same pin.
+	$(PIPC) torch==2.13.0
+	$(PIPC) -e .
+	touch $@
+
+$(VENV)/.dev: $(VENV)/.run
+	$(PIPC) -e '.[dev]'
+	touch $@
+
+setup: $(VENV)/.run
+setup-dev: $(VENV)/.dev
+
+run: setup
+	$(PY) -m app migrate
+	$(PY) -m app load-demo
+	$(PY) -m app serve
+
+test: setup-dev
+	$(PY) -m pytest -q
+
+bench: setup-dev
+	$(PY) scripts/bench.py
+
+lint: setup-dev
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+
+format: setup-dev
+	$(VENV)/bin/ruff format .
+	$(VENV)/bin/ruff check --fix .
+
+clean:
+	rm -rf $(VENV) var

@@ -1,0 +1,181 @@
+"""The published fist-bump data layout (DATA-FORMAT.md): parsing and writing, no file I/O.
+
+Every recording folder holds five files with the same episodes; each episode starts with a
+row of ``inf`` and has exactly ``T`` data rows. Files come with space, tab or comma
+delimiters and LF or CRLF line endings, so the reader splits on ``[\\s,]+``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+# File name -> (column count, the step field it fills).
+RECORDING_FILES: dict[str, tuple[int, str]] = {
+    "expert_observations.csv": (6, "observation"),
+    "human_hand_position_trajectories.csv": (3, "human_hand"),
+    "expert_actions.csv": (6, "joints"),
+    "robot_hand_position_trajectories.csv": (3, "robot_hand"),
+    "robot_hand_ori_trajectories.csv": (3, "robot_ori"),
+}
+FIELD_TO_FILE = {field: name for name, (_, field) in RECORDING_FILES.items()}
+
+HUMAN_FEATURE = "human_feature_experiment"
+ROBOT_FACTOR = "robot_factor_experiment"
+EVALUATION = "evaluation_experiment"
+
+# Folder names of the evaluation sections -> our section conditions.
+EVALUATION_SECTIONS = {
+    "wizard_of_oz": "wizard_of_oz",
+    "random_collect": "natural_bc",
+    "guided_collect": "guided_bc",
+}
+# baseline_orders_list.csv codes (DATA-FORMAT.md §4).
+BASELINE_CODE_TO_CONDITION = {0: "wizard_of_oz", 1: "natural_bc", 2: "guided_bc"}
+CONDITION_TO_BASELINE_CODE = {v: k for k, v in BASELINE_CODE_TO_CONDITION.items()}
+# mode_orders_list.csv codes.
+MODE_CODE_TO_NAME = {0: "normal", 1: "diversion"}
+MODE_NAME_TO_CODE = {v: k for k, v in MODE_CODE_TO_NAME.items()}
+
+_SPLIT = re.compile(r"[\s,]+")
+
+
+class FormatError(ValueError):
+    """A published-layout file that cannot be read; the message names the problem."""
+
+
+@dataclass(frozen=True)
+class ParsedFile:
+    episodes: list[np.ndarray]  # each (T, ncols) float64
+    delimiter: str  # "space" | "tab" | "comma"
+    crlf: bool
+    final_newline: bool
+
+
+def factor_folder_to_rbf(factor_id: int) -> str:
+    """``factor_K`` holds RBF-(K+1) (DATA-FORMAT.md §4)."""
+    return f"RBF-{factor_id + 1}"
+
+
+def rbf_to_factor_folder(rbf: str) -> int:
+    return int(rbf.split("-")[1]) - 1
+
+
+def parse_recording(text: str, ncols: int, steps: int, name: str = "<file>") -> ParsedFile:
+    """Split a recording file into episodes of ``steps`` rows of ``ncols`` numbers.
+
+    Raises FormatError naming the line and the problem on any deviation: a wrong column
+    count, a value that is not a number, NaN, a data row before the first ``inf`` marker,
+    or an episode that is not exactly ``steps`` rows long.
+    """
+    crlf = "\r\n" in text
+    final_newline = text.endswith("\n")
+    delimiter = "comma" if "," in text else ("tab" if "\t" in text else "space")
+    episodes: list[np.ndarray] = []
+    current: list[list[float]] | None = None
+    lines = text.splitlines()
+    for lineno, raw in enumerate(lines, start=1):
+        line = raw.strip()
+        if not line:
+            if lineno == len(lines):
+                continue
+            raise FormatError(f"{name}: line {lineno}: empty line")
+        cells = [c for c in _SPLIT.split(line) if c]
+        if len(cells) != ncols:
+            raise FormatError(
+                f"{name}: line {lineno}: expected {ncols} columns, found {len(cells)}"
+            )
+        try:
+            values = [float(c) for c in cells]
+        except ValueError:
+            raise FormatError(f"{name}: line {lineno}: not a number in {line[:60]!r}") from None
+        infs = [math.isinf(v) for v in values]
+        if all(infs):
+            if current is not None:
+                _close(episodes, current, steps, name, lineno)
+            current = []
+            continue
+        if any(infs) or any(math.isnan(v) for v in values):
+            raise FormatError(f"{name}: line {lineno}: inf or NaN inside a data row")
+        if current is None:
+            raise FormatError(f"{name}: line {lineno}: data before the first inf marker row")
+        current.append(values)
+    if current is None:
+        raise FormatError(f"{name}: no episodes (no inf marker row)")
+    _close(episodes, current, steps, name, len(lines) + 1)
+    return ParsedFile(episodes, delimiter, crlf, final_newline)
+
+
+def _close(
+    episodes: list[np.ndarray], rows: list[list[float]], steps: int, name: str, lineno: int
+) -> None:
+    if len(rows) != steps:
+        raise FormatError(
+            f"{name}: episode {len(episodes) + 1} (ending before line {lineno}) has "
+            f"{len(rows)} rows, expected {steps}"
+        )
+    episodes.append(np.asarray(rows, dtype=np.float64))
+
+
+def format_recording(episodes: list[np.ndarray]) -> str:
+    """Write episodes in the default published style: space-separated, LF, final newline.
+
+    Values are written with Python's ``repr`` so that a re-import gives the same floats.
+    """
+    out: list[str] = []
+    for ep in episodes:
+        arr = np.asarray(ep, dtype=np.float64)
+        out.append(" ".join(["inf"] * arr.shape[1]))
+        out.extend(" ".join(repr(float(v)) for v in row) for row in arr)
+    return "\n".join(out) + "\n"
+
+
+def parse_int_table(text: str, ncols: int, name: str = "<file>") -> list[list[int]]:
+    """Read an order list: whitespace-separated integers, one row per planned participant."""
+    rows: list[list[int]] = []
+    for lineno, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line:
+            continue
+        cells = [c for c in _SPLIT.split(line) if c]
+        if len(cells) != ncols:
+            raise FormatError(
+                f"{name}: line {lineno}: expected {ncols} columns, found {len(cells)}"
+            )
+        try:
+            rows.append([int(c) for c in cells])
+        except ValueError:
+            raise FormatError(f"{name}: line {lineno}: not an integer in {line[:60]!r}") from None
+    if not rows:
+        raise FormatError(f"{name}: empty order list")
+    return rows
+
+
+def format_int_table(rows: list[list[int]]) -> str:
+    return "".join(" ".join(str(v) for v in row) + "\n" for row in rows)
+
+
+def validate_orders(
+    factor_orders: list[list[int]], mode_orders: list[list[int]], n_factors: int
+) -> None:
+    """Each factor row must be a permutation of 0..n-1; mode pairs must be {0, 1}."""
+    for i, row in enumerate(factor_orders, start=1):
+        if sorted(row) != list(range(n_factors)):
+            raise FormatError(f"factor_orders_list.csv: row {i} is not a permutation: {row}")
+    for i, row in enumerate(mode_orders, start=1):
+        for k in range(n_factors):
+            pair = row[2 * k : 2 * k + 2]
+            if sorted(pair) != [0, 1]:
+                raise FormatError(
+                    f"mode_orders_list.csv: row {i}, factor {k}: expected one normal (0) and "
+                    f"one diversion (1), found {pair}"
+                )
+
+
+def is_frozen(observation: np.ndarray, tol: float = 1e-9) -> bool:
+    """A pose track with the same pose on every row (tracker froze, DATA-FORMAT.md §6)."""
+    obs = np.asarray(observation)
+    return bool(obs.shape[0] > 1 and np.all(np.abs(obs - obs[0]) <= tol))

@@ -1,0 +1,335 @@
+"""Segmentation of a 3-D hand trajectory into rest -> reach -> hold -> withdraw -> rest.
+
+Every HBF and RBF of the fist-bump task is defined on these phases (FRAMEWORK.md, Module 1:
+"how that segmentation is done must be explicit, configurable and tested"), so every choice
+below is a field of :class:`SegmentationParams`, and every :class:`Segmentation` carries the
+parameters that produced it (``to_dict()``).
+
+Algorithm (every step is invariant to a constant offset of the trajectory, and symmetric under
+time reversal once the preferred rest end is swapped too, so reversing a trajectory and
+``rest_from`` swaps reach and withdraw exactly):
+
+1. Smooth each coordinate with a centred median filter (``smooth_window`` steps, mirrored at
+   the ends). A median, not a mean, because MediaPipe produces single-frame outliers of 10-50 cm
+   (e.g. the first row of human-feature subject 1 trial 1); a median of 5 removes outliers up to
+   2 frames long and, unlike a moving average, does not shift the onset of a monotone movement.
+2. Speed per step = norm of the central difference of the smoothed positions (m/step).
+3. Rest pose = median of the first or last ``rest_steps`` raw positions (``rest_from``; raw, because
+   the mirrored smoothing window at an end already sees the first steps of a movement).
+   If that end lies farther than ``away_threshold`` along ``approach_direction`` (rest -> partner)
+   than the other end, the hand is holding out there, so the other end is used. Defaults: the
+   human hand prefers the *end*, because the human is the initiator and recordings often begin
+   with the hand already out (DATA-FORMAT.md §2: the interaction fills the first 15-35 steps; in
+   the data the start and end poses of the human hand differ by a median of 12 cm); the robot
+   prefers the *start* (the home pose after the reset), falling back to the end for arms that
+   start raised (evaluation subject 3, guided_collect). Approach: -X (toward the robot) for the
+   human hand in the robot base frame, +z (raised) for the robot hand in any frame.
+4. An *excursion* is a maximal run of steps farther than ``away_threshold`` from rest. A *still*
+   step has speed below ``still_speed``. A hold is a run of at least ``min_hold_steps`` still
+   steps inside an excursion. The excursion used is the longest one that contains a hold.
+5. hold_start = first step of the first hold run; hold_end (= withdraw_start) = one past the last
+   step of the last hold run, so a brief movement at the bump itself stays inside the hold.
+   reach_start = walking back from the excursion's first step over moving (non-still) steps;
+   withdraw_end = walking forward from its last step over moving steps (both exclusive ends).
+
+Phase intervals are half-open: reach = [reach_start, hold_start), hold = [hold_start, hold_end),
+withdraw = [hold_end, withdraw_end). A boundary the recording does not show is ``None``, never a
+guess: a hand already away from rest at step 0 gives reach_start None
+("starts_away_from_rest"; hold_start is None too if the hand is already still at step 0); one
+still away at the last step gives withdraw_end None ("never_withdraws"; hold_end is None too if
+the hand is still holding at the last step). A hand inside the rest zone but moving at step 0
+gets reach_start 0 (and symmetrically withdraw_end T): its position bounds the error to a step.
+
+Threshold defaults, from the published data (speeds of the median-5 smoothed trajectories) and
+first principles; speeds are in m/step because the true sampling period is unknown
+(DATA-FORMAT.md §2) and a per-step threshold does not depend on it:
+
+* Human hand (MediaPipe world wrist): at rest the smoothed speed has median 1.6 mm/step and 95th
+  percentile 13 mm/step; reaching moves 0.05-0.15 m/step. ``still_speed`` = 0.02 m/step sits above
+  rest jitter and well below reaching. The hold is 0.14-0.6 m from rest (5th-95th percentile of
+  the peak displacement 0.14 m) while rest jitter is 1-2 cm, so ``away_threshold`` = 0.08 m.
+* Robot hand (encoder-based, long runs of identical rows): rest speed 95th percentile 1.7 mm/step,
+  reaching 0.05-0.13 m/step, and the diverted slow reach of RBF-2 only 0.013-0.04 m/step, so
+  ``still_speed`` = 0.01 m/step: a higher threshold would call the slowed reach a hold and bias
+  RBF-2 exactly where it is diverted. The price: in the human-feature sessions the wizard's hold
+  creeps at 1-3 cm/step and some of those robot holds are reported as "no_hold" (robot-side
+  features of those sessions are not used by any HBF). The hold is 0.34-0.6 m from home (5th
+  percentile of the peak displacement 0.34 m) but the wizard leaves the arm up to ~0.13 m from
+  home after the withdrawal (90th percentile of the start-end distance), so ``away_threshold`` =
+  0.15 m. There is no tracking noise to remove, and the robot often starts moving at step 1, so it
+  is not smoothed and its rest pose is the first row (``rest_steps`` = 1).
+* ``min_hold_steps`` = 3 for the human: a speed minimum at a turn-around lasts 1-2 steps after
+  smoothing, and the authors' own RBF-6 diversion treats "still for 3 steps" as holding
+  (DATA-FORMAT.md §4). 2 for the robot: its positions carry no noise, so two consecutive steps
+  under 1 cm/step are already a stop, and the wizard's bump is often that brief.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.ndimage import median_filter, uniform_filter1d
+
+PHASES = ("rest", "reach", "hold", "withdraw", "away")  # "away": an excursion with no hold
+
+OK = "ok"
+NO_REACH = "no_reach"
+NO_HOLD = "no_hold"
+STARTS_AWAY = "starts_away_from_rest"
+NEVER_WITHDRAWS = "never_withdraws"
+
+
+@dataclass(frozen=True)
+class SegmentationParams:
+    """Every choice of the segmentation; stored with each result."""
+
+    smooth_method: str = "median"  # "median" | "mean" | "none"
+    smooth_window: int = 5  # steps, odd
+    still_speed: float = 0.02  # m/step; below it a step is "still"
+    away_threshold: float = 0.08  # m from the rest pose; beyond it the hand is "away"
+    min_hold_steps: int = 3  # consecutive still steps that make a hold
+    rest_from: str = "end"  # "start" | "end": the end of the episode whose pose is rest
+    rest_steps: int = 5  # steps at that end whose median is the rest pose
+    # Direction from rest toward the partner. When given and the preferred end lies farther
+    # than away_threshold along it than the other end, the other end is taken as rest.
+    approach_direction: tuple[float, float, float] | None = None
+    step_period: float = 0.05  # s per step (nominal); only used to report speeds in m/s
+
+    def __post_init__(self) -> None:
+        if self.smooth_method not in ("median", "mean", "none"):
+            raise ValueError(f"smooth_method must be median, mean or none: {self.smooth_method}")
+        if self.smooth_window < 1 or self.smooth_window % 2 == 0:
+            raise ValueError("smooth_window must be a positive odd number of steps")
+        if self.rest_from not in ("start", "end"):
+            raise ValueError(f"rest_from must be start or end: {self.rest_from}")
+        if self.approach_direction is not None and not np.any(self.approach_direction):
+            raise ValueError("approach_direction must be a non-zero vector")
+        if self.still_speed <= 0 or self.away_threshold <= 0 or self.step_period <= 0:
+            raise ValueError("thresholds and the step period must be positive")
+        if self.min_hold_steps < 1 or self.rest_steps < 1:
+            raise ValueError("min_hold_steps and rest_steps must be at least 1")
+
+    @property
+    def still_speed_m_s(self) -> float:
+        return self.still_speed / self.step_period
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        if d["approach_direction"] is not None:
+            d["approach_direction"] = list(d["approach_direction"])
+        return d
+
+
+HUMAN_HAND_PARAMS = SegmentationParams(approach_direction=(-1.0, 0.0, 0.0))
+ROBOT_HAND_PARAMS = SegmentationParams(
+    smooth_method="none",
+    still_speed=0.01,
+    away_threshold=0.15,
+    min_hold_steps=2,
+    rest_from="start",
+    rest_steps=1,
+    approach_direction=(0.0, 0.0, 1.0),
+)
+
+
+@dataclass(frozen=True)
+class Segmentation:
+    """Phase boundaries (step indices, half-open intervals) of one hand trajectory."""
+
+    params: SegmentationParams
+    status: str  # "ok" or the first of ``issues``
+    issues: tuple[str, ...]
+    reach_start: int | None
+    hold_start: int | None
+    hold_end: int | None  # = withdraw_start
+    withdraw_end: int | None
+    labels: np.ndarray = field(repr=False)  # (T,) phase name per step
+    rest_pose: np.ndarray = field(repr=False)  # (3,)
+    smoothed: np.ndarray = field(repr=False)  # (T, 3)
+    speed: np.ndarray = field(repr=False)  # (T,) m/step
+    rest_end: str = "start"  # the end of the episode that gave the rest pose
+
+    @property
+    def withdraw_start(self) -> int | None:
+        return self.hold_end
+
+    @property
+    def has_hold(self) -> bool:
+        return "hold" in set(self.labels.tolist())
+
+    def hold_steps(self) -> np.ndarray:
+        """Indices of the observed hold steps (also when a hold boundary is unobserved)."""
+        return np.flatnonzero(self.labels == "hold")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "status": self.status,
+            "issues": list(self.issues),
+            "reach_start": self.reach_start,
+            "hold_start": self.hold_start,
+            "hold_end": self.hold_end,
+            "withdraw_start": self.hold_end,
+            "withdraw_end": self.withdraw_end,
+            "labels": self.labels.tolist(),
+            "rest_pose": self.rest_pose.tolist(),
+            "rest_end": self.rest_end,
+            "params": self.params.to_dict(),
+        }
+
+
+def smooth(positions: np.ndarray, method: str, window: int) -> np.ndarray:
+    p = np.asarray(positions, dtype=np.float64)
+    if method == "none" or window == 1:
+        return p.copy()
+    if method == "median":
+        return median_filter(p, size=(window, 1), mode="mirror")
+    return uniform_filter1d(p, size=window, axis=0, mode="mirror")
+
+
+def step_speed(positions: np.ndarray) -> np.ndarray:
+    """Central-difference speed per step (m/step); one-sided at the ends."""
+    p = np.asarray(positions, dtype=np.float64)
+    if len(p) < 2:
+        return np.zeros(len(p))
+    return np.linalg.norm(np.gradient(p, axis=0), axis=1)
+
+
+def path_speed(positions: np.ndarray, start: int, end: int, step_period: float) -> float:
+    """Mean speed over [start, end): path length of the steps start..end divided by its time."""
+    p = np.asarray(positions, dtype=np.float64)[start : end + 1]
+    n = len(p) - 1
+    if n < 1:
+        raise ValueError("a speed needs at least one step")
+    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum() / (n * step_period))
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Maximal runs of True as (first, last) inclusive."""
+    out: list[tuple[int, int]] = []
+    start = None
+    for i, m in enumerate(mask.tolist()):
+        if m and start is None:
+            start = i
+        elif not m and start is not None:
+            out.append((start, i - 1))
+            start = None
+    if start is not None:
+        out.append((start, len(mask) - 1))
+    return out
+
+
+def _rest_pose(p: np.ndarray, params: SegmentationParams) -> tuple[np.ndarray, str]:
+    k = min(params.rest_steps, len(p))
+    ends = {"start": np.median(p[:k], axis=0), "end": np.median(p[-k:], axis=0)}
+    chosen = params.rest_from
+    other = "end" if chosen == "start" else "start"
+    if params.approach_direction is not None:
+        u = np.asarray(params.approach_direction, dtype=np.float64)
+        u = u / np.linalg.norm(u)
+        # The preferred end is out toward the partner: the hand is holding there, not resting.
+        if float((ends[chosen] - ends[other]) @ u) > params.away_threshold:
+            chosen = other
+    return ends[chosen], chosen
+
+
+def segment(positions: np.ndarray, params: SegmentationParams = HUMAN_HAND_PARAMS) -> Segmentation:
+    """Segment a (T, 3) hand trajectory into rest / reach / hold / withdraw / rest."""
+    raw = np.asarray(positions, dtype=np.float64)
+    if raw.ndim != 2 or raw.shape[1] != 3 or len(raw) < 2:
+        raise ValueError(f"expected a (T, 3) trajectory with T >= 2, got {raw.shape}")
+    if not np.all(np.isfinite(raw)):
+        raise ValueError("trajectory holds NaN or inf")
+    T = len(raw)
+    p = smooth(raw, params.smooth_method, params.smooth_window)
+    speed = step_speed(p)
+    rest, rest_end = _rest_pose(raw, params)
+    away = np.linalg.norm(p - rest, axis=1) > params.away_threshold
+    still = speed < params.still_speed
+    labels = np.full(T, "rest", dtype="<U8")
+
+    def result(status: str, issues: tuple[str, ...] = (), **b: int | None) -> Segmentation:
+        return Segmentation(
+            params, status, issues or ((status,) if status != OK else ()),
+            b.get("reach_start"), b.get("hold_start"), b.get("hold_end"), b.get("withdraw_end"),
+            labels, rest, p, speed, rest_end,
+        )  # fmt: skip
+
+    excursions = _runs(away)
+    if not excursions:
+        return result(NO_REACH)
+    candidates = []
+    for a, b in excursions:
+        holds = [
+            (s + a, e + a) for s, e in _runs(still[a : b + 1]) if e - s + 1 >= params.min_hold_steps
+        ]
+        if holds:
+            candidates.append((b - a, a, b, holds))
+    if not candidates:
+        a, b = max(excursions, key=lambda r: r[1] - r[0])
+        labels[a : b + 1] = "away"
+        return result(NO_HOLD)
+    # Longest excursion; on a tie the one nearer the middle of the episode, for reversal symmetry.
+    _, a, b, holds = max(candidates, key=lambda c: (c[0], -abs(c[1] + c[2] - (T - 1))))
+
+    hold_start: int | None = holds[0][0]
+    hold_end: int | None = holds[-1][1] + 1
+    rs = a
+    while rs > 0 and not still[rs - 1]:
+        rs -= 1
+    we = b + 1
+    while we < T and not still[we]:
+        we += 1
+    reach_start: int | None = rs
+    withdraw_end: int | None = we
+    issues: list[str] = []
+    if a == 0:
+        # Already away from rest at the first step: the reach began before the recording.
+        reach_start = None
+        issues.append(STARTS_AWAY)
+        if hold_start == 0:
+            hold_start = None
+    if b == T - 1:
+        withdraw_end = None
+        issues.append(NEVER_WITHDRAWS)
+        if hold_end == T:
+            hold_end = None
+
+    hs = 0 if hold_start is None else hold_start
+    he = T if hold_end is None else hold_end
+    labels[rs:hs] = "reach"
+    labels[hs:he] = "hold"
+    labels[he:we] = "withdraw"
+    return result(
+        issues[0] if issues else OK, tuple(issues),
+        reach_start=reach_start, hold_start=hold_start, hold_end=hold_end, withdraw_end=withdraw_end,
+    )  # fmt: skip
+
+
+def robot_hand_in_base_frame(
+    robot_hand: np.ndarray,
+    robot_ori: np.ndarray,
+    anchor: tuple[float, float, float] = (0.016, -0.156, 0.59),
+    home_step: int = 0,
+) -> np.ndarray:
+    """Map the robot hand from its session-dependent world frame into the robot base frame.
+
+    DATA-FORMAT.md §3: x, y are in an odometry frame whose heading is the yaw ``wz`` of the hand
+    orientation at the home pose. The displacement from the home step is rotated by -wz(home)
+    about the vertical and re-anchored at the median home position of the near-origin sessions.
+    Heights (z) are kept as displacements from home added to the anchor's height. ``home_step``
+    is the step taken as the home pose (0 unless the arm starts away from home).
+    """
+    pos = np.asarray(robot_hand, dtype=np.float64)
+    ori = np.asarray(robot_ori, dtype=np.float64)
+    if pos.shape != ori.shape or pos.ndim != 2 or pos.shape[1] != 3:
+        raise ValueError(f"robot_hand and robot_ori must both be (T, 3): {pos.shape}, {ori.shape}")
+    yaw = float(ori[home_step, 2])
+    c, s = np.cos(-yaw), np.sin(-yaw)
+    d = pos - pos[home_step]
+    out = np.empty_like(d)
+    out[:, 0] = c * d[:, 0] - s * d[:, 1]
+    out[:, 1] = s * d[:, 0] + c * d[:, 1]
+    out[:, 2] = d[:, 2]
+    return out + np.asarray(anchor, dtype=np.float64)

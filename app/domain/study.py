@@ -1,0 +1,82 @@
+"""Study configuration and section conditions: validated, pure."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from collections.abc import Mapping, Sequence
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+StudyKind = Literal["hbf_collection", "rbf_interpretation", "evaluation"]
+
+_CONDITION = re.compile(
+    r"^(natural|guided|guided:HBF-\d+|normal:RBF-\d+|diversion:RBF-\d+|wizard_of_oz|natural_bc|guided_bc)$"
+)
+CONDITIONS_BY_KIND: dict[str, tuple[str, ...]] = {
+    "hbf_collection": ("natural", "guided"),
+    "rbf_interpretation": ("normal", "diversion"),
+    "evaluation": ("wizard_of_oz", "natural_bc", "guided_bc"),
+}
+
+
+class StudyConfig(BaseModel):
+    """What a study fixes before its first session. Stored as JSON on the study row."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    task: str = "fistbump"
+    candidate_hbfs: list[str] = Field(default_factory=lambda: ["HBF-1", "HBF-2", "HBF-3", "HBF-4"])
+    candidate_rbfs: list[str] = Field(default_factory=lambda: [f"RBF-{k}" for k in range(1, 7)])
+    r_div: float = Field(0.5, gt=0, le=10, description="divergence ratio |φ_nor − φ_div| / |φ_nor|")
+    steps: int = Field(60, ge=2, le=10000, description="T, steps per episode")
+    window: int = Field(10, ge=1, le=1000, description="w, pose steps in a BC state")
+    step_period: float = Field(0.05, gt=0, le=10, description="seconds per step (nominal)")
+    master_seed: int = Field(0, ge=0, description="seeds every counterbalanced order")
+    order_design: Literal["random", "latin", "williams", "published"] = "williams"
+    # Order lists as published (one row per planned participant), when imported.
+    published_orders: dict[str, list[list[int]]] = Field(default_factory=dict)
+    notes: list[str] = Field(default_factory=list)
+
+    @field_validator("candidate_hbfs")
+    @classmethod
+    def _hbf_ids(cls, v: list[str]) -> list[str]:
+        for x in v:
+            if not re.fullmatch(r"HBF-\d+", x):
+                raise ValueError(f"not an HBF id: {x!r} (expected HBF-k)")
+        return v
+
+    @field_validator("candidate_rbfs")
+    @classmethod
+    def _rbf_ids(cls, v: list[str]) -> list[str]:
+        for x in v:
+            if not re.fullmatch(r"RBF-\d+", x):
+                raise ValueError(f"not an RBF id: {x!r} (expected RBF-k)")
+        return v
+
+
+def validate_condition(condition: str, kind: str | None = None) -> str:
+    if not _CONDITION.match(condition):
+        raise ValueError(f"unknown section condition {condition!r}")
+    if kind is not None and condition.split(":")[0] not in CONDITIONS_BY_KIND[kind]:
+        raise ValueError(f"condition {condition!r} does not belong to a {kind} study")
+    return condition
+
+
+def episode_hash(arrays: Mapping[str, Sequence[Sequence[float]] | np.ndarray | None]) -> str:
+    """sha256 of an episode's arrays, independent of how they are stored.
+
+    Floats are written with ``repr`` (exact), keys sorted, absent arrays left out.
+    """
+    canon: dict[str, Any] = {}
+    for key in sorted(arrays):
+        value = arrays[key]
+        if value is None:
+            continue
+        rows = np.asarray(value, dtype=np.float64).tolist()
+        canon[key] = rows
+    blob = json.dumps(canon, sort_keys=True, separators=(",", ":"), allow_nan=True)
+    return hashlib.sha256(blob.encode()).hexdigest()

@@ -1,0 +1,113 @@
+"""Likert ratings: 1..5 only; a repeated submit (same client request id) is a no-op."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+
+from app.storage import audit
+from app.storage.db import Database
+from app.storage.models import Episode, Rating, Section, StudySession, Trial
+
+LIKERT_ANCHORS = {1: "very poor", 2: "poor", 3: "fair", 4: "good", 5: "excellent"}
+
+
+class RatingError(ValueError):
+    def __init__(self, status: int, detail: str) -> None:
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+
+
+@dataclass
+class RatingResult:
+    rating: dict
+    created: bool
+
+
+def _out(r: Rating) -> dict:
+    return {
+        "id": r.id,
+        "session_id": r.session_id,
+        "episode_id": r.episode_id,
+        "item": r.item,
+        "value": r.value,
+        "scale_min": r.scale_min,
+        "scale_max": r.scale_max,
+        "client_request_id": r.client_request_id,
+        "created_at": r.created_at.isoformat() if r.created_at else None,
+    }
+
+
+def submit_rating(
+    db: Database,
+    session_id: int,
+    value: int,
+    client_request_id: str,
+    episode_id: int | None = None,
+    item: str = "performance",
+    actor: str = "tablet",
+) -> RatingResult:
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 5:
+        raise RatingError(422, f"value: must be an integer from 1 to 5, got {value!r}")
+    for attempt in range(2):
+        try:
+            with db.write() as s:
+                existing = s.scalar(
+                    select(Rating).where(Rating.client_request_id == client_request_id)
+                )
+                if existing is not None:
+                    same = (existing.session_id, existing.episode_id, existing.item, existing.value)
+                    if same != (session_id, episode_id, item, value):
+                        raise RatingError(
+                            409,
+                            f"client_request_id {client_request_id!r} was already used for a "
+                            "different answer",
+                        )
+                    return RatingResult(_out(existing), created=False)
+                if s.get(StudySession, session_id) is None:
+                    raise RatingError(404, f"session {session_id} not found")
+                if episode_id is not None:
+                    owner = s.scalar(
+                        select(Section.session_id)
+                        .join(Trial, Trial.section_id == Section.id)
+                        .join(Episode, Episode.trial_id == Trial.id)
+                        .where(Episode.id == episode_id)
+                    )
+                    if owner is None:
+                        raise RatingError(404, f"episode {episode_id} not found")
+                    if owner != session_id:
+                        raise RatingError(
+                            422, f"episode {episode_id} does not belong to session {session_id}"
+                        )
+                r = Rating(
+                    session_id=session_id,
+                    episode_id=episode_id,
+                    item=item,
+                    value=value,
+                    client_request_id=client_request_id,
+                )
+                s.add(r)
+                s.flush()
+                audit.record(
+                    s, actor, "rating", f"session:{session_id}", {"rating_id": r.id, "item": item}
+                )
+                return RatingResult(_out(r), created=True)
+        except IntegrityError:
+            # Another writer stored the same request id between our check and insert
+            # (PostgreSQL has no database-wide write lock): read theirs on the retry.
+            if attempt == 1:
+                raise
+    raise AssertionError("unreachable")
+
+
+def list_ratings(db: Database, session_id: int) -> list[dict]:
+    with db.read() as s:
+        return [
+            _out(r)
+            for r in s.scalars(
+                select(Rating).where(Rating.session_id == session_id).order_by(Rating.id)
+            )
+        ]

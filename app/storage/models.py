@@ -1,0 +1,207 @@
+"""SQLAlchemy models of a study: study → session (participant × study) → section → trial →
+episode → steps, plus ratings and the append-only audit trail.
+
+Per-step arrays are stored as JSON lists of floats. Python writes floats with ``repr``, which
+round-trips exactly, so an exported episode re-imports to the same numbers.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    CheckConstraint,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+STUDY_KINDS = ("hbf_collection", "rbf_interpretation", "evaluation")
+SESSION_STATUSES = ("planned", "running", "paused", "completed", "ended_early")
+
+
+class Study(Base):
+    __tablename__ = "study"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(200))
+    kind: Mapped[str] = mapped_column(String(40))
+    task: Mapped[str] = mapped_column(String(40), default="fistbump")
+    config: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    # "published:<experiment folder>" for imported studies: makes a re-import find its study.
+    source: Mapped[str | None] = mapped_column(String(200), unique=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    sessions: Mapped[list[StudySession]] = relationship(back_populates="study")
+    __table_args__ = (CheckConstraint(f"kind IN {STUDY_KINDS}", name="ck_study_kind"),)
+
+
+class Participant(Base):
+    __tablename__ = "participant"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    code: Mapped[str] = mapped_column(String(32), unique=True)
+    # Where the participant came from, e.g. "evaluation_experiment/subject_3"; never a name.
+    external_ref: Mapped[str | None] = mapped_column(String(200))
+    excluded: Mapped[bool] = mapped_column(Boolean, default=False)
+    excluded_reason: Mapped[str | None] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class Demographics(Base):
+    """Kept apart from trajectories so that no export carries it unless asked."""
+
+    __tablename__ = "demographics"
+    participant_id: Mapped[int] = mapped_column(
+        ForeignKey("participant.id", ondelete="CASCADE"), primary_key=True
+    )
+    age_band: Mapped[str | None] = mapped_column(String(20))
+    gender: Mapped[str | None] = mapped_column(String(40))
+    robot_experience: Mapped[str | None] = mapped_column(String(40))
+
+
+class StudySession(Base):
+    __tablename__ = "session"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("study.id", ondelete="CASCADE"))
+    participant_id: Mapped[int] = mapped_column(ForeignKey("participant.id"))
+    status: Mapped[str] = mapped_column(String(20), default="planned")
+    consent_version: Mapped[str | None] = mapped_column(String(40))
+    consented_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    ended_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    study: Mapped[Study] = relationship(back_populates="sessions")
+    participant: Mapped[Participant] = relationship()
+    sections: Mapped[list[Section]] = relationship(
+        back_populates="session", order_by="Section.position"
+    )
+    __table_args__ = (
+        UniqueConstraint("study_id", "participant_id", name="uq_session_participant"),
+        CheckConstraint(f"status IN {SESSION_STATUSES}", name="ck_session_status"),
+    )
+
+
+class Section(Base):
+    __tablename__ = "section"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    session_id: Mapped[int] = mapped_column(ForeignKey("session.id", ondelete="CASCADE"))
+    position: Mapped[int] = mapped_column(Integer)
+    # natural | guided | guided:HBF-k | normal:RBF-k | diversion:RBF-k | wizard_of_oz |
+    # natural_bc | guided_bc  (validated in app.domain.conditions)
+    condition: Mapped[str] = mapped_column(String(40))
+    # The RBF trial a normal/diversion run belongs to (its two runs share a block).
+    block: Mapped[int | None] = mapped_column(Integer)
+    session: Mapped[StudySession] = relationship(back_populates="sections")
+    trials: Mapped[list[Trial]] = relationship(back_populates="section", order_by="Trial.position")
+    __table_args__ = (UniqueConstraint("session_id", "position", name="uq_section_position"),)
+
+
+class Trial(Base):
+    __tablename__ = "trial"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    section_id: Mapped[int] = mapped_column(ForeignKey("section.id", ondelete="CASCADE"))
+    position: Mapped[int] = mapped_column(Integer)
+    status: Mapped[str] = mapped_column(String(20), default="planned")
+    skipped_reason: Mapped[str | None] = mapped_column(Text)
+    section: Mapped[Section] = relationship(back_populates="trials")
+    episodes: Mapped[list[Episode]] = relationship(back_populates="trial", order_by="Episode.id")
+    __table_args__ = (UniqueConstraint("section_id", "position", name="uq_trial_position"),)
+
+
+class Episode(Base):
+    __tablename__ = "episode"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    trial_id: Mapped[int] = mapped_column(ForeignKey("trial.id", ondelete="CASCADE"))
+    # Denormalised for the list filters and exports.
+    study_id: Mapped[int] = mapped_column(ForeignKey("study.id", ondelete="CASCADE"), index=True)
+    n_steps: Mapped[int] = mapped_column(Integer, default=0)
+    step_period: Mapped[float] = mapped_column(Float, default=0.05)
+    content_hash: Mapped[str | None] = mapped_column(String(64), index=True)
+    incomplete: Mapped[bool] = mapped_column(Boolean, default=False)
+    excluded: Mapped[bool] = mapped_column(Boolean, default=False)
+    excluded_reason: Mapped[str | None] = mapped_column(Text)
+    flags: Mapped[list[str]] = mapped_column(JSON, default=list)
+    source: Mapped[str | None] = mapped_column(String(300))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    trial: Mapped[Trial] = relationship(back_populates="episodes")
+    steps: Mapped[list[Step]] = relationship(
+        back_populates="episode", order_by="Step.t", cascade="all, delete-orphan"
+    )
+
+
+STEP_ARRAYS = (
+    "observation",  # human pose (task layout; fist-bump: wrist xyz, elbow xyz)
+    "human_hand",  # human hand in the robot base frame
+    "performer_joints",  # the expert-moved robot (WoZ) or None
+    "command",  # what was sent to the robot the participant meets
+    "joints",  # measured joints of the robot the participant meets
+    "robot_hand",  # its hand position
+    "robot_ori",  # its hand orientation
+)
+
+
+class Step(Base):
+    __tablename__ = "step"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    episode_id: Mapped[int] = mapped_column(ForeignKey("episode.id", ondelete="CASCADE"))
+    t: Mapped[int] = mapped_column(Integer)
+    timestamp: Mapped[float | None] = mapped_column(Float)
+    observation: Mapped[list[float] | None] = mapped_column(JSON)
+    human_hand: Mapped[list[float] | None] = mapped_column(JSON)
+    performer_joints: Mapped[list[float] | None] = mapped_column(JSON)
+    command: Mapped[list[float] | None] = mapped_column(JSON)
+    joints: Mapped[list[float] | None] = mapped_column(JSON)
+    robot_hand: Mapped[list[float] | None] = mapped_column(JSON)
+    robot_ori: Mapped[list[float] | None] = mapped_column(JSON)
+    timings: Mapped[dict[str, float] | None] = mapped_column(JSON)
+    episode: Mapped[Episode] = relationship(back_populates="steps")
+    # One row per step: a resent step can never be stored twice.
+    __table_args__ = (UniqueConstraint("episode_id", "t", name="uq_step_t"),)
+
+
+class Rating(Base):
+    __tablename__ = "rating"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    session_id: Mapped[int] = mapped_column(ForeignKey("session.id", ondelete="CASCADE"))
+    episode_id: Mapped[int | None] = mapped_column(ForeignKey("episode.id", ondelete="SET NULL"))
+    item: Mapped[str] = mapped_column(String(80), default="performance")
+    value: Mapped[int] = mapped_column(Integer)
+    scale_min: Mapped[int] = mapped_column(Integer, default=1)
+    scale_max: Mapped[int] = mapped_column(Integer, default=5)
+    # Made by the tablet once per answer; a retried submit carries the same id.
+    client_request_id: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    __table_args__ = (
+        CheckConstraint("value >= scale_min AND value <= scale_max", name="ck_rating_range"),
+        Index("ix_rating_session", "session_id"),
+    )
+
+
+class AuditEvent(Base):
+    """Append-only. Each event stores the hash of the previous one, so an edit breaks the chain."""
+
+    __tablename__ = "audit_event"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    actor: Mapped[str] = mapped_column(String(120))
+    action: Mapped[str] = mapped_column(String(80))
+    target: Mapped[str | None] = mapped_column(String(200))
+    details: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    prev_hash: Mapped[str] = mapped_column(String(64))
+    hash: Mapped[str] = mapped_column(String(64))

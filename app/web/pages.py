@@ -1,0 +1,109 @@
+"""Server-rendered pages (Jinja). Everything they need is vendored under static/."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi.responses import HTMLResponse
+from fastapi.templating import Jinja2Templates
+from markupsafe import Markup
+from sqlalchemy.orm import Session
+
+from app.config import ROOT
+from app.storage import repo
+from app.storage.models import Study
+from app.web.deps import read_session
+from app.web.svg import line_chart
+
+templates = Jinja2Templates(directory=str(ROOT / "templates"))
+router = APIRouter(include_in_schema=False)
+
+
+@router.get("/", response_class=HTMLResponse)
+def index(request: Request, s: Session = Depends(read_session)) -> HTMLResponse:
+    return templates.TemplateResponse(request, "index.html", {"studies": repo.study_counts(s)})
+
+
+@router.get("/studies/{study_id}", response_class=HTMLResponse)
+def study_page(
+    request: Request, study_id: int, page: int = 1, s: Session = Depends(read_session)
+) -> HTMLResponse:
+    st = s.get(Study, study_id)
+    if st is None:
+        raise HTTPException(404, f"study {study_id} not found")
+    size = 60
+    items, total = repo.list_episodes(s, study_id, offset=(max(page, 1) - 1) * size, limit=size)
+    return templates.TemplateResponse(
+        request,
+        "study.html",
+        {
+            "study": st,
+            "episodes": items,
+            "total": total,
+            "page": max(page, 1),
+            "pages": max(1, -(-total // size)),
+        },
+    )
+
+
+@router.get("/episodes/{episode_id}", response_class=HTMLResponse)
+def episode_page(
+    request: Request, episode_id: int, s: Session = Depends(read_session)
+) -> HTMLResponse:
+    info = repo.get_episode_info(s, episode_id)
+    if info is None:
+        raise HTTPException(404, f"episode {episode_id} not found")
+    a = repo.episode_arrays(s, episode_id)
+    t = [float(x) * info.step_period for x in a["t"]]
+    charts = []
+    hh, rh = a["human_hand"], a["robot_hand"]
+    if hh is not None or rh is not None:
+        series = []
+        if hh is not None:
+            series.append(("human hand Z", hh[:, 2].tolist()))
+        if rh is not None:
+            series.append(("robot hand z", rh[:, 2].tolist()))
+        charts.append(line_chart(series, t, "Hand heights", "time (s, nominal)", "m"))
+    if hh is not None:
+        charts.append(
+            line_chart(
+                [("X (toward robot: lower)", hh[:, 0].tolist()), ("Y", hh[:, 1].tolist())],
+                t,
+                "Human hand, robot base frame",
+                "time (s, nominal)",
+                "m",
+            )
+        )
+    if rh is not None:
+        d = rh - rh[0]
+        charts.append(
+            line_chart(
+                [("dx", d[:, 0].tolist()), ("dy", d[:, 1].tolist()), ("dz", d[:, 2].tolist())],
+                t,
+                "Robot hand displacement from t=0 (session world frame)",
+                "time (s, nominal)",
+                "m",
+            )
+        )
+    j = a["joints"]
+    if j is not None:
+        names = [
+            "RShoulderPitch",
+            "RShoulderRoll",
+            "RElbowYaw",
+            "RElbowRoll",
+            "RWristYaw",
+            "HipRoll",
+        ]
+        charts.append(
+            line_chart(
+                [(n, j[:, i].tolist()) for i, n in enumerate(names[: j.shape[1]])],
+                t,
+                "Robot joints",
+                "time (s, nominal)",
+                "rad",
+                height=300,
+            )
+        )
+    return templates.TemplateResponse(
+        request, "episode.html", {"e": info, "charts": [Markup(c) for c in charts]}
+    )

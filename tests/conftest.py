@@ -1,0 +1,174 @@
+"""Shared fixtures. The published data set is read from ../shared beside the repo (CI has it)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PUBLISHED_DIR = Path(
+    os.environ.get(
+        "APP_TEST_PUBLISHED_DIR",
+        ROOT.parent / "shared" / "datasets" / "process-oriented-framework" / "data",
+    )
+)
+
+
+@pytest.fixture(scope="session")
+def published_dir() -> Path:
+    if not PUBLISHED_DIR.is_dir():
+        pytest.fail(f"published data set not found at {PUBLISHED_DIR} (set APP_TEST_PUBLISHED_DIR)")
+    return PUBLISHED_DIR
+
+
+@pytest.fixture(scope="session")
+def published(published_dir):
+    """The whole published data set read into memory (read-only: do not mutate arrays)."""
+    from app.services.published_reader import read_published
+
+    return read_published(published_dir)
+
+
+# ---------------------------------------------------------------------------------------------
+# Databases: a real SQLite file per test, and a real PostgreSQL server started for the session.
+
+import secrets  # noqa: E402
+import shutil  # noqa: E402
+import socket  # noqa: E402
+import subprocess  # noqa: E402
+import tempfile  # noqa: E402
+
+PG_BIN = Path("/usr/lib/postgresql/15/bin")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="session")
+def pg_server():
+    """URL prefix of a PostgreSQL server: APP_TEST_POSTGRES_URL, or one started here."""
+    url = os.environ.get("APP_TEST_POSTGRES_URL")
+    if url:
+        yield url.rstrip("/")
+        return
+    if not (PG_BIN / "initdb").exists():
+        if os.environ.get("APP_TEST_REQUIRE_POSTGRES"):
+            pytest.fail(f"PostgreSQL 15 not installed at {PG_BIN}")
+        pytest.skip("PostgreSQL 15 not installed (CI installs it: .ci/run)")
+    d = Path(tempfile.mkdtemp(prefix="pg-"))
+    port = _free_port()
+    as_pg = ["su", "postgres", "-c"] if os.geteuid() == 0 else ["bash", "-c"]
+    if os.geteuid() == 0:
+        shutil.chown(d, "postgres", "postgres")
+    subprocess.run(
+        [*as_pg, f"{PG_BIN}/initdb -D {d}/data -U postgres --auth=trust -E UTF8 --locale=C.UTF-8"],
+        check=True,
+        capture_output=True,
+    )
+    subprocess.run(
+        [
+            *as_pg,
+            f"{PG_BIN}/pg_ctl -D {d}/data -l {d}/log -w -o "
+            f"'-c listen_addresses=127.0.0.1 -p {port} -k {d} -c fsync=off' start",
+        ],
+        check=True,
+        capture_output=True,
+    )
+    try:
+        yield f"postgresql+psycopg://postgres@127.0.0.1:{port}"
+    finally:
+        subprocess.run(
+            [*as_pg, f"{PG_BIN}/pg_ctl -D {d}/data -m fast -w stop"], capture_output=True
+        )
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def new_pg_database(server: str) -> str:
+    import psycopg
+
+    name = "t_" + secrets.token_hex(6)
+    dsn = server.replace("postgresql+psycopg://", "postgresql://") + "/postgres"
+    with psycopg.connect(dsn, autocommit=True) as conn:
+        conn.execute(f"CREATE DATABASE {name}")
+    return f"{server}/{name}"
+
+
+def _migrated(url: str):
+    from app.storage.db import Database, migrate
+
+    migrate(url)
+    return Database(url)
+
+
+@pytest.fixture
+def sqlite_url(tmp_path) -> str:
+    return f"sqlite:///{tmp_path / 'test.db'}"
+
+
+@pytest.fixture
+def db(sqlite_url):
+    """An empty, migrated SQLite database file."""
+    d = _migrated(sqlite_url)
+    yield d
+    d.dispose()
+
+
+@pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
+def any_db(request, tmp_path):
+    """An empty, migrated database on each backend."""
+    if request.param == "sqlite":
+        url = f"sqlite:///{tmp_path / 'test.db'}"
+    else:
+        url = new_pg_database(request.getfixturevalue("pg_server"))
+    d = _migrated(url)
+    yield d
+    d.dispose()
+
+
+@pytest.fixture(scope="session")
+def imported_sqlite_template(tmp_path_factory, published_dir) -> Path:
+    """A SQLite file holding the whole published data set, imported once per session."""
+    from app.services.importer import import_published
+
+    path = tmp_path_factory.mktemp("template") / "published.db"
+    d = _migrated(f"sqlite:///{path}")
+    import_published(d, published_dir)
+    d.dispose()
+    return path
+
+
+@pytest.fixture
+def imported_db(imported_sqlite_template, tmp_path):
+    """A private copy of the imported published data set (SQLite), safe to write to."""
+    from app.storage.db import Database
+
+    path = tmp_path / "published.db"
+    shutil.copy(imported_sqlite_template, path)
+    d = Database(f"sqlite:///{path}")
+    yield d
+    d.dispose()
+
+
+@pytest.fixture
+def client_for():
+    """Make a TestClient for a Database."""
+    from fastapi.testclient import TestClient
+
+    from app.config import Settings
+    from app.main import create_app
+
+    clients = []
+
+    def make(database):
+        c = TestClient(create_app(Settings(env="test", database_url=database.url), database))
+        clients.append(c)
+        return c
+
+    yield make
+    for c in clients:
+        c.close()

@@ -1,0 +1,94 @@
+"""SQLite settings, one writer at a time, migrations, and the audit chain."""
+
+from __future__ import annotations
+
+import threading
+
+from sqlalchemy import func, select, text
+
+from app.storage import audit
+from app.storage.db import Database, alembic_config, migrate
+from app.storage.models import AuditEvent, Participant, Study
+
+
+def test_sqlite_pragmas(db):
+    with db.engine.connect() as c:
+        assert c.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert c.exec_driver_sql("PRAGMA synchronous").scalar() == 2  # FULL
+        assert c.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+
+
+def test_eight_concurrent_writers_never_see_database_is_locked(db):
+    """Each thread runs read-then-write transactions; BEGIN IMMEDIATE serialises them."""
+    errors: list[BaseException] = []
+    per_thread = 25
+
+    def work(k: int) -> None:
+        try:
+            for i in range(per_thread):
+                with db.write() as s:
+                    n = s.scalar(select(func.count(Participant.id)))
+                    s.add(Participant(code=f"T{k}-{i}-{n}", external_ref=None))
+        except BaseException as e:  # noqa: BLE001
+            errors.append(e)
+
+    threads = [threading.Thread(target=work, args=(k,)) for k in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    with db.read() as s:
+        assert s.scalar(select(func.count(Participant.id))) == 8 * per_thread
+
+
+def test_a_failed_transaction_writes_nothing(db):
+    try:
+        with db.write() as s:
+            s.add(Study(name="x", kind="evaluation", config={}))
+            s.flush()
+            raise RuntimeError("boom")
+    except RuntimeError:
+        pass
+    with db.read() as s:
+        assert s.scalar(select(func.count(Study.id))) == 0
+
+
+def test_check_constraints_hold_in_the_database(any_db):
+    import pytest
+    from sqlalchemy.exc import IntegrityError
+
+    with pytest.raises(IntegrityError), any_db.write() as s:
+        s.add(Study(name="x", kind="not-a-kind", config={}))
+
+
+def test_migrations_downgrade_and_upgrade(tmp_path):
+    from alembic import command
+
+    url = f"sqlite:///{tmp_path / 'm.db'}"
+    migrate(url)
+    command.downgrade(alembic_config(url), "base")
+    d = Database(url)
+    with d.engine.connect() as c:
+        names = {r[0] for r in c.execute(text("select name from sqlite_master where type='table'"))}
+    assert names <= {"alembic_version"}
+    migrate(url)
+    with d.engine.connect() as c:
+        names = {r[0] for r in c.execute(text("select name from sqlite_master where type='table'"))}
+    assert {"study", "episode", "step", "rating", "audit_event", "demographics"} <= names
+    d.dispose()
+
+
+def test_audit_chain_detects_an_edit(any_db):
+    with any_db.write() as s:
+        for i in range(3):
+            audit.record(s, "tester", "did", f"thing:{i}", {"i": i})
+    with any_db.read() as s:
+        ok, msg = audit.verify_chain(s)
+    assert ok, msg
+    with any_db.write() as s:
+        ev = s.scalars(select(AuditEvent).order_by(AuditEvent.id)).all()[1]
+        ev.details = {"i": 99}
+    with any_db.read() as s:
+        ok, msg = audit.verify_chain(s)
+    assert not ok and msg == "audit event 2: content does not match its hash"
