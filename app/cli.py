@@ -98,6 +98,27 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from app.services.published_reader import PublishedDataError
+    from app.services.reproduce import reproduce
+
+    data_dir, out = Path(args.data_dir), Path(args.out)
+    try:
+        reproduce(data_dir, out, bc=None if args.no_bc else _bc_hook(args))
+    except PublishedDataError as e:
+        raise UsageError(str(e)) from None
+    return 0
+
+
+def _bc_hook(args: argparse.Namespace):
+    from app.services.bc_jobs import reproduce_hook
+
+    seeds = [int(x) for x in str(args.seeds).split(",") if x.strip()]
+    if not seeds:
+        raise UsageError("--seeds: give at least one seed, e.g. 0 or 0,1,2")
+    return reproduce_hook(epochs=args.bc_epochs, seeds=seeds)
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -134,6 +155,18 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--format", default="published", choices=["published", "csv"])
     sp.add_argument("--out", required=True)
     sp.set_defaults(func=cmd_export)
+
+    sp = sub.add_parser(
+        "reproduce", help="import the published data into a fresh db, run every analysis"
+    )
+    sp.add_argument("data_dir")
+    sp.add_argument(
+        "--out", required=True, help="folder for reproduce.db, report.html, results.json"
+    )
+    sp.add_argument("--no-bc", action="store_true", help="skip training the BC models")
+    sp.add_argument("--bc-epochs", type=int, default=500)
+    sp.add_argument("--seeds", default="0", help="comma-separated BC seeds, e.g. 0,1,2")
+    sp.set_defaults(func=cmd_reproduce)
 
     for name, (func, help_) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_)

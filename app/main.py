@@ -7,7 +7,7 @@ from fastapi.staticfiles import StaticFiles
 
 from app.config import ROOT, Settings, get_settings
 from app.storage.db import Database
-from app.web import api, errors, pages
+from app.web import api, errors, pages, results
 
 
 def create_app(settings: Settings | None = None, db: Database | None = None) -> FastAPI:
@@ -21,6 +21,7 @@ def create_app(settings: Settings | None = None, db: Database | None = None) -> 
     application.state.db = db or Database(settings.database_url, settings.sqlite_busy_timeout_ms)
     errors.install(application)
     application.include_router(api.router)
+    application.include_router(results.router)
     application.include_router(pages.router)
     application.mount("/static", StaticFiles(directory=str(ROOT / "static")), name="static")
     return application

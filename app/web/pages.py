@@ -15,6 +15,24 @@ from app.web.deps import read_session
 from app.web.svg import line_chart
 
 templates = Jinja2Templates(directory=str(ROOT / "templates"))
+
+
+def fmt_num(v: object, digits: int = 3) -> str:
+    """Numbers for tables: 3 significant digits, p-values readable, undefined as n/a."""
+    if v is None:
+        return "n/a"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if v != 0 and abs(v) < 10**-(digits):
+            return f"{v:.{digits - 1}e}"
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+templates.env.filters["num"] = fmt_num
 router = APIRouter(include_in_schema=False)
 
 

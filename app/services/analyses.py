@@ -1,0 +1,475 @@
+"""The framework's analyses over a study in the database.
+
+* :func:`hbf_selection` — Module 1: HBFs of the natural demonstrations, Laplacian Score per
+  HBF, the representative HBFs and the curated guided set.
+* :func:`rbf_interpreter` — Module 2: Likert scores normal vs diversion per RBF (paired tests,
+  Holm across the candidate RBFs, influential RBFs) and the manipulation check on the
+  objective RBF values of the same runs.
+* :func:`evaluation` — the evaluation study: Likert by policy, each RBF by policy, and the
+  imitation error table when BC results are given.
+
+Every choice the data leaves open is a field of :class:`AnalysisSettings`, and every result
+carries the settings it used and the episodes or participants it left out, with the reason.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from dataclasses import asdict, dataclass, field, replace
+from itertools import combinations
+from typing import Any, Literal
+
+import numpy as np
+from sqlalchemy import select
+
+from app.domain import stats
+from app.domain.features import DiversionPair, manipulation_check, normalise
+from app.domain.laplacian import laplacian_score, select_representative
+from app.domain.tasks import get_task
+from app.storage import repo
+from app.storage.db import Database
+from app.storage.models import Episode, Rating, Study
+
+POLICIES = ("wizard_of_oz", "natural_bc", "guided_bc")
+
+
+@dataclass(frozen=True)
+class AnalysisSettings:
+    # Laplacian Score (see app.domain.laplacian for each choice).
+    k: int = 5
+    t: float | None = None
+    scaling: Literal["zscore", "minmax", "none"] = "zscore"
+    # Demonstrations with an undefined HBF: "drop_rows" uses complete cases only;
+    # "impute_median" fills each undefined value with that HBF's median over the defined
+    # ones (keeps every demonstration in the graph, at the cost of invented values); reported
+    # side by side as a sensitivity check.
+    hbf_missing: Literal["drop_rows", "impute_median"] = "drop_rows"
+    selection: Literal["fixed", "largest_gap"] = "largest_gap"
+    n_rep: int | None = None
+    # The published data does not say which guided trial followed which HBF's instruction:
+    # "pool" keeps every guided trial; "by_label" keeps sections labelled guided:HBF-k only.
+    guided_mapping: Literal["pool", "by_label"] = "pool"
+    # Delays whose human onset happened before the recording began: "bound" takes step 0 as
+    # the onset (a lower bound, flagged), "undefined" leaves them out.
+    censored: Literal["undefined", "bound"] = "bound"
+    zero_method: Literal["wilcox", "pratt", "zsplit"] = "zsplit"
+    alpha: float = 0.05
+    normalisation: Literal["minmax", "zscore", "none"] = "minmax"
+    rating_item: str = "performance"
+    # Leave out episodes carrying these flags (the frozen pose track of DATA-FORMAT.md §6).
+    exclude_flags: tuple[str, ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["exclude_flags"] = list(self.exclude_flags)
+        return d
+
+
+@dataclass
+class LoadedEpisode:
+    info: repo.EpisodeInfo
+    arrays: dict[str, np.ndarray | None]
+
+    @property
+    def participant(self) -> str:
+        return self.info.participant_code
+
+    @property
+    def label(self) -> str:
+        """How results name a participant: the published subject number where there is one."""
+        n = self.info.subject_number
+        return f"subject_{n}" if n is not None else self.info.participant_code
+
+
+@dataclass
+class StudyData:
+    study: dict[str, Any]
+    episodes: list[LoadedEpisode]
+    left_out: list[dict[str, Any]] = field(default_factory=list)
+
+
+def load_study(db: Database, study_id: int, settings: AnalysisSettings) -> StudyData:
+    """Episodes usable for analysis; excluded, incomplete or flagged ones are listed, not used."""
+    with db.read() as s:
+        st = s.get(Study, study_id)
+        if st is None:
+            raise LookupError(f"study {study_id} not found")
+        meta = {"id": st.id, "name": st.name, "kind": st.kind, "task": st.task}
+        keep, left_out = [], []
+        for info, arrays in repo.iter_study_episodes(s, study_id):
+            why = None
+            if info.participant_excluded:
+                why = "participant excluded"
+            elif info.excluded:
+                why = f"episode excluded: {info.excluded_reason}"
+            elif info.incomplete:
+                why = "episode incomplete"
+            elif flags := set(info.flags) & set(settings.exclude_flags):
+                why = f"flag {', '.join(sorted(flags))}"
+            if why:
+                left_out.append(
+                    {"episode_id": info.id, "participant": info.participant_code, "reason": why}
+                )
+            else:
+                keep.append(LoadedEpisode(info, arrays))
+    return StudyData(meta, keep, left_out)
+
+
+def _task_params(task_name: str, settings: AnalysisSettings):
+    task = get_task(task_name)
+    params = task.default_params
+    if hasattr(params, "censored"):
+        params = replace(params, censored=settings.censored)
+    return task, params
+
+
+def _clean(x: Any) -> Any:
+    """JSON-safe: NaN and inf become None."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_clean(v) for v in x]
+    if isinstance(x, np.floating):
+        return _clean(float(x))
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+# -- Module 1 ---------------------------------------------------------------------------------
+
+
+def hbf_selection(db: Database, study_id: int, settings: AnalysisSettings) -> dict[str, Any]:
+    data = load_study(db, study_id, settings)
+    task, params = _task_params(data.study["task"], settings)
+    hbf_ids = [f.id for f in task.hbfs]
+    natural = [e for e in data.episodes if e.info.condition == "natural"]
+    rows, table = [], []
+    for e in natural:
+        values = {fid: task.feature(fid).compute(e.arrays, params) for fid in hbf_ids}
+        rows.append([np.nan if v.value is None else v.value for v in values.values()])
+        table.append(
+            {
+                "episode_id": e.info.id,
+                "participant": e.label,
+                "trial": e.info.trial_position,
+                **{fid: v.to_dict() for fid, v in values.items()},
+            }
+        )
+    X = np.asarray(rows, dtype=np.float64).reshape(len(rows), len(hbf_ids))
+    undefined = {fid: int(np.isnan(X[:, j]).sum()) for j, fid in enumerate(hbf_ids)}
+
+    def score(policy: str) -> dict[str, Any]:
+        Xp = X.copy()
+        notes = []
+        if policy == "impute_median":
+            for j, fid in enumerate(hbf_ids):
+                col = Xp[:, j]
+                if np.isnan(col).all():
+                    notes.append(f"{fid}: undefined on every demonstration, left undefined")
+                    continue
+                col[np.isnan(col)] = np.nanmedian(col)
+        res = laplacian_score(
+            Xp,
+            k=settings.k,
+            t=settings.t,
+            scaling=settings.scaling,
+            feature_names=hbf_ids,
+            nan_policy="drop_rows",
+        )
+        sel = select_representative(res.scores, n_rep=settings.n_rep, method=settings.selection)
+        return {
+            "missing_values": policy,
+            "laplacian_scores": res.scores,
+            "ranking": res.ranking,
+            "representative": sel.selected,
+            "n_demonstrations": res.n_rows_used,
+            "dropped": [table[i]["episode_id"] for i in res.dropped_rows],
+            "laplacian_settings": res.settings,
+            "selection": {
+                "method": sel.method,
+                "n_rep": sel.n_rep,
+                "sorted_scores": sel.sorted_scores,
+                "gap": sel.gap,
+                "notes": sel.notes,
+            },
+            "notes": [*res.notes, *notes],
+        }
+
+    main = score(settings.hbf_missing)
+    other = "impute_median" if settings.hbf_missing == "drop_rows" else "drop_rows"
+    sensitivity = score(other)
+    guided = [e for e in data.episodes if e.info.condition.startswith("guided")]
+    if settings.guided_mapping == "pool":
+        curated = guided
+        curation_note = (
+            "guided trials are not labelled with their HBF (published data: DATA-FORMAT.md "
+            "§7.2), so every guided trial is kept as one pool"
+        )
+    else:
+        curated = [
+            e for e in guided if e.info.condition.split(":")[-1] in set(main["representative"])
+        ]
+        curation_note = "guided sections labelled guided:HBF-k of a representative HBF"
+    return _clean(
+        {
+            "study": data.study,
+            "laplacian_scores": main["laplacian_scores"],
+            "ranking": main["ranking"],
+            "representative": main["representative"],
+            "n_natural": len(natural),
+            "n_demonstrations_scored": main["n_demonstrations"],
+            "undefined_per_hbf": undefined,
+            "detail": main,
+            "sensitivity": sensitivity,
+            "curation": {
+                "guided_mapping": settings.guided_mapping,
+                "note": curation_note,
+                "n_guided": len(guided),
+                "episode_ids": [e.info.id for e in curated],
+            },
+            "hbfs": [f.describe() for f in task.hbfs],
+            "table": table,
+            "left_out": data.left_out,
+            "settings": {
+                **settings.to_dict(),
+                "task_params": params.to_dict() if hasattr(params, "to_dict") else None,
+            },
+        }
+    )
+
+
+# -- Module 2 ---------------------------------------------------------------------------------
+
+
+def _ratings(db: Database, study_id: int, item: str) -> dict[int, list[int]]:
+    """episode id -> rating values of that episode (normally one)."""
+    out: dict[int, list[int]] = defaultdict(list)
+    with db.read() as s:
+        q = (
+            select(Rating.episode_id, Rating.value)
+            .join(Episode, Episode.id == Rating.episode_id)
+            .where(Episode.study_id == study_id, Rating.item == item)
+            .order_by(Rating.id)
+        )
+        for eid, value in s.execute(q):
+            out[eid].append(value)
+    return out
+
+
+def _rating_of(ratings: dict[int, list[int]], eid: int) -> float | None:
+    vals = ratings.get(eid)
+    # More than one rating of a run means a re-rating; the latest answer stands.
+    return float(vals[-1]) if vals else None
+
+
+def _paired(a: list, b: list, ids: list, labels: tuple[str, str], settings) -> dict[str, Any]:
+    return stats.paired_test(
+        a, b, ids=ids, labels=labels, zero_method=settings.zero_method, alpha=settings.alpha
+    )
+
+
+def _short(test: dict[str, Any]) -> dict[str, Any]:
+    tt = test.get("t_test") or {}
+    return {
+        "t": tt.get("t"),
+        "df": test.get("df"),
+        "p": tt.get("p"),
+        "d_z": (test.get("effect_sizes") or {}).get("d_z", {}).get("value"),
+        "n": test.get("n"),
+    }
+
+
+def rbf_interpreter(db: Database, study_id: int, settings: AnalysisSettings) -> dict[str, Any]:
+    data = load_study(db, study_id, settings)
+    task, params = _task_params(data.study["task"], settings)
+    ratings = _ratings(db, study_id, settings.rating_item)
+    runs: dict[tuple[int, str], dict[str, LoadedEpisode]] = defaultdict(dict)
+    label: dict[int, str] = {}
+    for e in data.episodes:
+        mode, _, rbf = e.info.condition.partition(":")
+        if mode in ("normal", "diversion"):
+            runs[(e.info.participant_id, rbf)][mode] = e
+            label[e.info.participant_id] = e.label
+    per_rbf: dict[str, Any] = {}
+    pvals: dict[str, float | None] = {}
+    for f in task.rbfs:
+        ids, nor, div = [], [], []
+        for (pid, rbf), modes in sorted(runs.items()):
+            if rbf != f.id or not {"normal", "diversion"} <= modes.keys():
+                continue
+            ids.append(label[pid])
+            nor.append(_rating_of(ratings, modes["normal"].info.id))
+            div.append(_rating_of(ratings, modes["diversion"].info.id))
+        test = _paired(nor, div, ids, ("normal", "diversion"), settings)
+        pvals[f.id] = (test.get("t_test") or {}).get("p")
+        per_rbf[f.id] = {"name": f.name, "likert": test, "n_rated": test.get("n", 0)}
+    adjusted = stats.holm(pvals)
+    influential = [rid for rid, p in adjusted.items() if p is not None and p < settings.alpha]
+    for rid, p in adjusted.items():
+        per_rbf[rid]["p_holm"] = p
+        per_rbf[rid]["influential"] = rid in influential
+    pairs = [
+        DiversionPair(pid, rbf, m["normal"].arrays, m["diversion"].arrays)
+        for (pid, rbf), m in sorted(runs.items())
+        if {"normal", "diversion"} <= m.keys()
+    ]
+    check = manipulation_check(pairs, task, params)
+    for c in check.values():
+        # Name participants as the rest of the results do.
+        for row in c.get("subjects", []) if isinstance(c, dict) else []:
+            row["subject"] = label[row["subject"]]
+        for row in c.get("undefined", []) if isinstance(c, dict) else []:
+            row["subject"] = label[row["subject"]]
+    manip = {}
+    for f in task.rbfs:
+        c = check.get(f.id)
+        if not c:
+            continue
+        ratios = [
+            abs(r["change"]) / abs(r["normal"]["value"])
+            for r in c["subjects"]
+            if r["normal"]["value"]
+        ]
+        n_bound = sum(
+            1 for r in c["subjects"] if r["normal"].get("bound") or r["diversion"].get("bound")
+        )
+        manip[f.id] = {
+            "name": f.name,
+            "unit": f.unit,
+            "expected_direction": c["expected_direction"],
+            "n": c["n"],
+            "fraction_in_expected_direction": c["fraction_expected"],
+            "fraction_higher": c["fraction_higher"],
+            "fraction_lower": c["fraction_lower"],
+            "median_change": c["median_change"],
+            "median_realised_ratio": float(np.median(ratios)) if ratios else None,
+            "n_lower_bounds": n_bound,
+            "undefined": c["undefined"],
+            "subjects": c["subjects"],
+        }
+    return _clean(
+        {
+            "study": data.study,
+            "rbfs": per_rbf,
+            "influential": influential,
+            "n_ratings": sum(len(v) for v in ratings.values()),
+            "manipulation_check": manip,
+            "rbf_definitions": [f.describe() for f in task.rbfs],
+            "left_out": data.left_out,
+            "settings": {
+                **settings.to_dict(),
+                "task_params": params.to_dict() if hasattr(params, "to_dict") else None,
+            },
+        }
+    )
+
+
+# -- Evaluation -------------------------------------------------------------------------------
+
+
+def evaluation(
+    db: Database,
+    study_id: int,
+    settings: AnalysisSettings,
+    influential: list[str] | None = None,
+    imitation: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    data = load_study(db, study_id, settings)
+    task, params = _task_params(data.study["task"], settings)
+    ratings = _ratings(db, study_id, settings.rating_item)
+    by: dict[str, dict[str, LoadedEpisode]] = defaultdict(dict)
+    for e in data.episodes:
+        if e.info.condition in POLICIES:
+            by[e.label][e.info.condition] = e
+    who = sorted(by, key=lambda w: (len(w), w))
+    rbf_ids = influential if influential else [f.id for f in task.rbfs]
+    rbf_note = (
+        "RBFs found influential by the RBF interpreter"
+        if influential
+        else "no influential RBFs known (no Likert scores in the RBF study): every candidate RBF"
+    )
+    pairs_of = [(a, b) for a, b in combinations(POLICIES, 2)]
+
+    def by_policy(value_of) -> dict[str, Any]:
+        vals = {p: [value_of(by[w][p]) if p in by[w] else None for w in who] for p in POLICIES}
+        out: dict[str, Any] = {
+            p: {
+                "mean": stats.describe(v)["mean"],
+                "sd": stats.describe(v)["sd"],
+                "n": stats.describe(v)["n"],
+            }
+            for p, v in vals.items()
+        }
+        out["tests"] = {}
+        out["tests_full"] = {}
+        for a, b in pairs_of:
+            t = _paired(vals[a], vals[b], who, (a, b), settings)
+            out["tests"][f"{a}_vs_{b}"] = _short(t)
+            out["tests_full"][f"{a}_vs_{b}"] = t
+        out["values"] = {p: dict(zip(who, v, strict=True)) for p, v in vals.items()}
+        return out
+
+    likert = by_policy(lambda e: _rating_of(ratings, e.info.id))
+    rbf: dict[str, Any] = {}
+    for rid in rbf_ids:
+        f = task.feature(rid)
+        raw: dict[int, Any] = {}
+
+        def value(e: LoadedEpisode, f=f, raw=raw) -> float | None:
+            fv = f.compute(e.arrays, params)
+            raw[e.info.id] = fv.to_dict()
+            return fv.value
+
+        res = by_policy(value)
+        flat = [v for p in POLICIES for v in res["values"][p].values()]
+        norm = normalise(flat, settings.normalisation)
+        res.update(
+            {
+                "name": f.name,
+                "unit": f.unit,
+                "normalisation": {k: v for k, v in norm.items() if k != "values"},
+                "undefined": [
+                    {"episode_id": eid, "reason": d["reason"]}
+                    for eid, d in raw.items()
+                    if d["value"] is None
+                ],
+            }
+        )
+        rbf[rid] = res
+    return _clean(
+        {
+            "study": data.study,
+            "participants": who,
+            "likert": likert,
+            "n_ratings": sum(len(v) for v in ratings.values()),
+            "rbf": rbf,
+            "rbf_selection": rbf_note,
+            "imitation_error": imitation,
+            "left_out": data.left_out,
+            "settings": {
+                **settings.to_dict(),
+                "task_params": params.to_dict() if hasattr(params, "to_dict") else None,
+            },
+        }
+    )
+
+
+def study_results(
+    db: Database, study_id: int, settings: AnalysisSettings | None = None
+) -> dict[str, Any]:
+    """The results of whichever analysis fits the study's kind."""
+    settings = settings or AnalysisSettings()
+    with db.read() as s:
+        st = s.get(Study, study_id)
+        if st is None:
+            raise LookupError(f"study {study_id} not found")
+        kind = st.kind
+    if kind == "hbf_collection":
+        return {"kind": kind, **hbf_selection(db, study_id, settings)}
+    if kind == "rbf_interpretation":
+        return {"kind": kind, **rbf_interpreter(db, study_id, settings)}
+    return {"kind": kind, **evaluation(db, study_id, settings)}

@@ -1,0 +1,185 @@
+"""One-command reproduction: import the published data into a fresh database, run every
+analysis, write ``report.html`` and ``results.json``."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from collections.abc import Callable
+from dataclasses import replace
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from app.config import ROOT
+from app.services.analyses import AnalysisSettings, evaluation, hbf_selection, rbf_interpreter
+from app.services.importer import import_published
+from app.storage.db import Database, migrate
+
+BcHook = Callable[[Database, dict[str, int], dict[str, Any]], dict[str, Any]]
+
+
+def code_version() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+        )
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def _evaluation_summary(ev: dict[str, Any]) -> dict[str, Any]:
+    out = {}
+    for rid, v in ev["rbf"].items():
+        out[rid] = {
+            **{p: v[p] for p in ("wizard_of_oz", "natural_bc", "guided_bc")},
+            "tests": v["tests"],
+            "name": v["name"],
+            "unit": v["unit"],
+        }
+    return out
+
+
+def reproduce(
+    data_dir: Path,
+    out_dir: Path,
+    settings: AnalysisSettings | None = None,
+    bc: BcHook | None = None,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    settings = settings or AnalysisSettings()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    db_path = out_dir / "reproduce.db"
+    for suffix in ("", "-wal", "-shm"):
+        Path(f"{db_path}{suffix}").unlink(missing_ok=True)
+    url = f"sqlite:///{db_path}"
+    started = time.perf_counter()
+    migrate(url)
+    db = Database(url)
+    try:
+        summary = import_published(db, data_dir, actor="reproduce")
+        ids = summary.study_ids
+        log(summary.lines()[-1])
+        hbf = {"kind": "hbf_collection", **hbf_selection(db, ids["hbf_collection"], settings)}
+        log(f"HBF selection: representative {hbf['representative']}")
+        rbf = {
+            "kind": "rbf_interpretation",
+            **rbf_interpreter(db, ids["rbf_interpretation"], settings),
+        }
+        log(f"RBF interpreter: influential {rbf['influential'] or 'none (no Likert scores)'}")
+        ev = {
+            "kind": "evaluation",
+            **evaluation(db, ids["evaluation"], settings, influential=rbf["influential"] or None),
+        }
+        flags = ("frozen_pose",)
+        ev_clean = evaluation(
+            db,
+            ids["evaluation"],
+            replace(settings, exclude_flags=flags),
+            influential=rbf["influential"] or None,
+        )
+        bc_results = bc(db, ids, {"hbf": hbf}) if bc else None
+        if bc_results:
+            ev["imitation_error"] = bc_results
+        results = {
+            "generated": datetime.now(UTC).isoformat(),
+            "code_version": code_version(),
+            "data_dir": str(data_dir),
+            "import": {
+                "episodes": {f"{k}/{c}": n for (k, c), n in sorted(summary.created.items())},
+                "warnings": summary.warnings,
+            },
+            "hbf": {
+                "laplacian_scores": hbf["laplacian_scores"],
+                "ranking": hbf["ranking"],
+                "representative": hbf["representative"],
+                "n_demonstrations_scored": hbf["n_demonstrations_scored"],
+                "undefined_per_hbf": hbf["undefined_per_hbf"],
+                "selection": hbf["detail"]["selection"],
+                "sensitivity": {
+                    k: hbf["sensitivity"][k]
+                    for k in ("missing_values", "laplacian_scores", "ranking", "representative")
+                },
+                "curation": {k: v for k, v in hbf["curation"].items() if k != "episode_ids"}
+                | {"n_curated": len(hbf["curation"]["episode_ids"])},
+                "settings": {**hbf["settings"], "laplacian": hbf["detail"]["laplacian_settings"]},
+            },
+            "rbf": {
+                "interpreter": {
+                    rid: {
+                        "n": v["likert"]["n"],
+                        "p_holm": v["p_holm"],
+                        "influential": v["influential"],
+                    }
+                    for rid, v in rbf["rbfs"].items()
+                },
+                "influential": rbf["influential"],
+                "n_ratings": rbf["n_ratings"],
+                "evaluation": _evaluation_summary(ev),
+                "evaluation_without_flagged": {
+                    "flags": list(flags),
+                    "rbf": _evaluation_summary(ev_clean),
+                },
+                "manipulation_check": {
+                    rid: {
+                        k: m[k]
+                        for k in (
+                            "n",
+                            "fraction_in_expected_direction",
+                            "median_change",
+                            "expected_direction",
+                            "fraction_higher",
+                            "fraction_lower",
+                            "median_realised_ratio",
+                            "n_lower_bounds",
+                        )
+                    }
+                    | {"n_undefined": len(m["undefined"]), "unit": m["unit"]}
+                    for rid, m in rbf["manipulation_check"].items()
+                },
+                "normalisation": (
+                    f"raw values in each RBF's own unit for every test; a "
+                    f"{settings.normalisation} rescaling over all episodes compared in a table "
+                    "is given beside them in the web results (comparisons across RBFs only)"
+                ),
+                "settings": rbf["settings"],
+            },
+            "bc": bc_results,
+            "seconds": None,
+        }
+        results["seconds"] = round(time.perf_counter() - started, 2)
+        (out_dir / "results.json").write_text(json.dumps(results, indent=2, allow_nan=False))
+        _write_report(out_dir, data_dir, summary.lines(), hbf, rbf, ev, ev_clean, flags, bc_results)
+        log(f"wrote {out_dir / 'report.html'} and {out_dir / 'results.json'}")
+        return results
+    finally:
+        db.dispose()
+
+
+def _write_report(out_dir, data_dir, summary_lines, hbf, rbf, ev, ev_clean, flags, bc) -> None:
+    from app.web.pages import templates
+    from app.web.results import charts_for
+
+    tpl = templates.env.get_template("report.html")
+    html = tpl.render(
+        css=(ROOT / "static" / "style.css").read_text(),
+        data_dir=str(data_dir),
+        summary=[line for line in summary_lines if not line.startswith("warning")],
+        generated=datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        version=code_version(),
+        sections=[
+            ("hbf", hbf, charts_for(hbf)),
+            ("rbf", rbf, charts_for(rbf)),
+            ("eval", ev, charts_for(ev)),
+        ],
+        policies=("wizard_of_oz", "natural_bc", "guided_bc"),
+        sensitivity={"flags": list(flags), "rbf": ev_clean["rbf"], "all": ev["rbf"]},
+        bc=bc,
+        query="",
+    )
+    (out_dir / "report.html").write_text(html)

@@ -1,0 +1,196 @@
+"""The analyses over the imported published data, checked against independent computations."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy import stats as sps
+from sqlalchemy import select
+
+from app.services.analyses import AnalysisSettings, evaluation, hbf_selection, rbf_interpreter
+from app.storage.models import Study
+
+
+def _sid(db, kind):
+    with db.read() as s:
+        return s.scalar(select(Study.id).where(Study.kind == kind))
+
+
+@pytest.fixture(scope="module")
+def results(imported_sqlite_template):
+    from app.storage.db import Database
+
+    db = Database(f"sqlite:///{imported_sqlite_template}")
+    st = AnalysisSettings()
+    out = {
+        "hbf": hbf_selection(db, _sid(db, "hbf_collection"), st),
+        "rbf": rbf_interpreter(db, _sid(db, "rbf_interpretation"), st),
+        "eval": evaluation(db, _sid(db, "evaluation"), st),
+    }
+    db.dispose()
+    return out
+
+
+def _paper_laplacian(X: np.ndarray, k: int) -> np.ndarray:
+    """He, Cai & Niyogi (2005), written out directly: z-scored data, symmetric kNN graph,
+    heat kernel with t = mean squared edge distance, no self loops."""
+    Z = (X - X.mean(0)) / X.std(0)
+    n = len(Z)
+    d2 = ((Z[:, None, :] - Z[None, :, :]) ** 2).sum(-1)
+    A = np.zeros((n, n), bool)
+    for i in range(n):
+        kth = np.sort(d2[i][np.arange(n) != i])[k - 1]
+        A[i] = (d2[i] <= kth) & (np.arange(n) != i)
+    A = A | A.T
+    t = d2[A].mean()
+    S = np.where(A, np.exp(-d2 / t), 0.0)
+    D = S.sum(1)
+    L = np.diag(D) - S
+    out = []
+    for f in X.T:
+        ft = f - (f @ D) / D.sum()
+        out.append((ft @ L @ ft) / (ft * D @ ft))
+    return np.asarray(out)
+
+
+def test_hbf_scores_match_the_papers_formula_on_the_reported_table(results):
+    h = results["hbf"]
+    ids = ["HBF-1", "HBF-2", "HBF-3", "HBF-4"]
+    rows = [[r[i]["value"] for i in ids] for r in h["table"]]
+    complete = np.asarray([r for r in rows if all(v is not None for v in r)], float)
+    assert len(complete) == h["n_demonstrations_scored"] and h["n_natural"] == 60
+    expect = _paper_laplacian(complete, k=5)
+    got = np.asarray([h["laplacian_scores"][i] for i in ids])
+    np.testing.assert_allclose(got, expect, rtol=1e-9)
+    assert h["ranking"] == [ids[i] for i in np.argsort(expect)]
+    assert set(h["representative"]) <= set(ids) and h["representative"]
+    # Every undefined HBF carries the reason, and the counts add up.
+    for fid in ids:
+        undefined = [r[fid] for r in h["table"] if r[fid]["value"] is None]
+        assert len(undefined) == h["undefined_per_hbf"][fid]
+        assert all(u["reason"] for u in undefined)
+    assert h["settings"]["k"] == 5 and h["settings"]["scaling"] == "zscore"
+    assert h["curation"]["guided_mapping"] == "pool" and len(h["curation"]["episode_ids"]) == 75
+
+
+def test_manipulation_check_finds_the_published_diversions(results):
+    """DATA-FORMAT.md §4 (measured independently on the files): reach onset later in 93 % of
+    subjects, reach speed slower 15/15, wrist yaw +1 rad 14/15, withdrawal later 13/15."""
+    m = results["rbf"]["manipulation_check"]
+    for rid in ("RBF-1", "RBF-2", "RBF-5", "RBF-6"):
+        assert m[rid]["n"] >= 10, rid
+        assert m[rid]["fraction_in_expected_direction"] >= 0.8, rid
+    assert m["RBF-2"]["median_change"] < 0 and m["RBF-5"]["median_change"] > 0.5
+    # RBF-4: the diverted runs show *less* hip motion in 12/15 (DATA-FORMAT.md §7.6).
+    assert m["RBF-4"]["fraction_lower"] >= 0.7 and m["RBF-4"]["expected_direction"] == 0
+    assert results["rbf"]["n_ratings"] == 0 and results["rbf"]["influential"] == []
+    for rid, v in results["rbf"]["rbfs"].items():
+        assert v["likert"]["n"] == 0 and v["influential"] is False, rid
+
+
+def test_evaluation_tests_equal_scipy_on_the_reported_values(results):
+    ev = results["eval"]
+    assert len(ev["participants"]) == 16
+    for rid, v in ev["rbf"].items():
+        for a, b in (("wizard_of_oz", "guided_bc"), ("wizard_of_oz", "natural_bc")):
+            xa = [v["values"][a][w] for w in ev["participants"]]
+            xb = [v["values"][b][w] for w in ev["participants"]]
+            keep = [(x, y) for x, y in zip(xa, xb, strict=True) if x is not None and y is not None]
+            t = v["tests"][f"{a}_vs_{b}"]
+            assert t["n"] == len(keep)
+            if len(keep) < 3:
+                continue
+            ref = sps.ttest_rel([x for x, _ in keep], [y for _, y in keep])
+            assert t["t"] == pytest.approx(ref.statistic, rel=1e-9)
+            assert t["p"] == pytest.approx(ref.pvalue, rel=1e-9)
+            assert t["df"] == len(keep) - 1
+            d = np.subtract(*zip(*keep, strict=True))
+            assert t["d_z"] == pytest.approx(d.mean() / d.std(ddof=1), rel=1e-9)
+
+
+def test_excluding_the_frozen_episode_drops_it(imported_db):
+    sid = _sid(imported_db, "evaluation")
+    all_ = evaluation(imported_db, sid, AnalysisSettings())
+    clean = evaluation(imported_db, sid, AnalysisSettings(exclude_flags=("frozen_pose",)))
+    assert all_["rbf"]["RBF-4"]["wizard_of_oz"]["n"] == 16
+    assert clean["rbf"]["RBF-4"]["wizard_of_oz"]["n"] == 15
+    assert [x["reason"] for x in clean["left_out"]] == ["flag frozen_pose"]
+
+
+def test_likert_ratings_flow_into_the_interpreter(imported_db):
+    """Ratings submitted for the published runs: diversion rated lower for RBF-2 only."""
+    from app.services.ratings import submit_rating
+    from app.storage import repo
+
+    sid = _sid(imported_db, "rbf_interpretation")
+    with imported_db.read() as s:
+        infos, _ = repo.list_episodes(s, sid)
+    rng = np.random.default_rng(3)
+    for info in infos:
+        mode, rbf = info.condition.split(":")
+        base = int(rng.integers(3, 6))
+        value = max(1, base - 2) if (mode == "diversion" and rbf == "RBF-2") else base
+        submit_rating(imported_db, info.session_id, value, f"r-{info.id}-abcd", info.id)
+    r = rbf_interpreter(imported_db, sid, AnalysisSettings())
+    assert r["n_ratings"] == 180
+    assert r["influential"] == ["RBF-2"]
+    L = r["rbfs"]["RBF-2"]["likert"]
+    assert (
+        L["n"] == 15
+        and L["descriptives"]["diversion"]["mean"] < L["descriptives"]["normal"]["mean"]
+    )
+    # Holm-adjusted p values never fall below the raw ones.
+    for v in r["rbfs"].values():
+        raw = (v["likert"]["t_test"] or {}).get("p")
+        if raw is not None and not math.isnan(raw):
+            assert v["p_holm"] >= raw - 1e-15
+
+
+def test_results_pages_and_json_twins(imported_db, client_for):
+    c = client_for(imported_db)
+    for kind, marker in (
+        ("hbf_collection", "Laplacian Score"),
+        ("rbf_interpretation", "Manipulation check"),
+        ("evaluation", "RBFs by policy"),
+    ):
+        sid = _sid(imported_db, kind)
+        page = c.get(f"/studies/{sid}/results")
+        assert page.status_code == 200 and marker in page.text and "<svg" in page.text
+        assert "Settings used" in page.text
+        js = c.get(f"/api/studies/{sid}/results")
+        assert js.status_code == 200 and js.json()["kind"] == kind
+        json.dumps(js.json(), allow_nan=False)
+    sid = _sid(imported_db, "hbf_collection")
+    fixed = c.get(f"/api/studies/{sid}/results", params={"selection": "fixed", "n_rep": 2}).json()
+    assert len(fixed["representative"]) == 2 and fixed["settings"]["n_rep"] == 2
+    bad = c.get(f"/api/studies/{sid}/results", params={"selection": "fixed"})
+    assert (
+        bad.status_code == 422
+        and bad.json()["detail"] == "n_rep: required when selection is 'fixed'"
+    )
+    assert c.get("/api/studies/999/results").status_code == 404
+
+
+def test_reproduce_writes_report_and_results(published_dir, tmp_path, capsys):
+    from app.cli import main
+
+    out = tmp_path / "out"
+    assert main(["reproduce", str(published_dir), "--out", str(out), "--no-bc"]) == 0
+    r = json.loads((out / "results.json").read_text())
+    assert set(r["hbf"]["laplacian_scores"]) == {"HBF-1", "HBF-2", "HBF-3", "HBF-4"}
+    assert r["hbf"]["ranking"][0] in r["hbf"]["representative"]
+    assert "k" in r["hbf"]["settings"] and "laplacian" in r["hbf"]["settings"]
+    ev = r["rbf"]["evaluation"]["RBF-4"]
+    assert set(ev) >= {"wizard_of_oz", "natural_bc", "guided_bc", "tests"}
+    assert set(ev["tests"]["wizard_of_oz_vs_guided_bc"]) >= {"t", "df", "p", "d_z"}
+    assert ev["wizard_of_oz"]["n"] == 16
+    m = r["rbf"]["manipulation_check"]["RBF-2"]
+    assert set(m) >= {"n", "fraction_in_expected_direction", "median_change"}
+    assert isinstance(r["rbf"]["normalisation"], str) and r["bc"] is None
+    html = (out / "report.html").read_text()
+    assert "HBF selection" in html and "Manipulation check" in html and "<svg" in html
+    assert 'href="/static' not in html  # self-contained: opens from disk
+    assert main(["reproduce", str(tmp_path / "nope"), "--out", str(out), "--no-bc"]) == 2
