@@ -94,7 +94,7 @@ def test_manipulation_check_finds_the_published_diversions(results):
 def test_evaluation_tests_equal_scipy_on_the_reported_values(results):
     ev = results["eval"]
     assert len(ev["participants"]) == 16
-    for rid, v in ev["rbf"].items():
+    for v in ev["rbf"].values():
         for a, b in (("wizard_of_oz", "guided_bc"), ("wizard_of_oz", "natural_bc")):
             xa = [v["values"][a][w] for w in ev["participants"]]
             xb = [v["values"][b][w] for w in ev["participants"]]
