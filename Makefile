@@ -5,13 +5,16 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 PIPC := $(PIP) install -q -c constraints.txt
 
-.PHONY: run test setup setup-dev serve controller bench lint format clean pose-model
+.PHONY: run test setup setup-dev serve controller bench lint format clean
 
 $(VENV)/.run: pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	# torch first, pinned to the CPU wheel on disk; everything else under the same pin.
 	$(PIPC) torch==2.13.0
 	$(PIPC) -e .
+	$(PIPC) --no-deps mediapipe==1.2.3
+	# The offline pose model, built once from the MediaPipe 0.10.21 wheel's TFLite files.
+	$(PY) scripts/build_pose_model.py
 	touch $@
 
 $(VENV)/.dev: $(VENV)/.run

@@ -22,10 +22,14 @@ class UsageError(Exception):
 
 
 def _db():
-    from app.storage.db import Database
+    from app.storage.db import Database, schema_problem
 
     s = get_settings()
-    return Database(s.database_url, s.sqlite_busy_timeout_ms)
+    db = Database(s.database_url, s.sqlite_busy_timeout_ms)
+    problem = schema_problem(db)
+    if problem:
+        raise UsageError(problem)
+    return db
 
 
 def cmd_migrate(args: argparse.Namespace) -> int:
@@ -119,6 +123,75 @@ def _bc_hook(args: argparse.Namespace):
     return reproduce_hook(epochs=args.bc_epochs, seeds=seeds)
 
 
+def _progress_bar(epoch: int, total: int, losses: list[float]) -> None:
+    width = 30
+    done = int(width * epoch / max(total, 1))
+    loss = ", ".join(f"{x:.3f}" for x in losses[:4])
+    sys.stderr.write(f"\r[{'#' * done}{'.' * (width - done)}] epoch {epoch}/{total}  NLL {loss}")
+    if epoch >= total:
+        sys.stderr.write("\n")
+    sys.stderr.flush()
+
+
+def cmd_train_bc(args: argparse.Namespace) -> int:
+    from app.services.bc_jobs import BCError, create_job, run_job
+
+    db = _db()
+    params = {
+        "study_id": int(args.study),
+        "datasets": [args.dataset],
+        "seeds": [int(x) for x in str(args.seed).split(",")],
+        "epochs": int(args.epochs),
+    }
+    try:
+        from app.services.bc_jobs import training_set
+
+        for seed in params["seeds"]:
+            training_set(db, params["study_id"], args.dataset, seed)
+    except (BCError, LookupError) as e:
+        raise UsageError(str(e)) from None
+    job_id = create_job(db, "train_bc", params)
+    job = run_job(db, job_id, on_progress=_progress_bar)
+    if job["status"] != "done":
+        raise UsageError(f"job {job_id} {job['status']}: {job['error'] or ''}".strip())
+    for mid in job["result"]["model_ids"]:
+        print(f"model {mid} stored (job {job_id})")
+    return 0
+
+
+def cmd_evaluate_bc(args: argparse.Namespace) -> int:
+    import json
+
+    from app.services.bc_jobs import BCError, evaluate_models
+
+    try:
+        res = evaluate_models(_db(), [int(x) for x in args.models], args.exclude_flag or ())
+    except BCError as e:
+        raise UsageError(str(e)) from None
+    for mid, m in res["models"].items():
+        print(
+            f"model {mid}: e_imit {m['e_imit_mean']:.4f} ± {m['e_imit_sd']:.4f} rad over "
+            f"{len(m['per_participant'])} participants"
+        )
+    if "test" in res:
+        t = res["test"]
+        print(f"paired t-test: t({t['df']}) = {t['t']:.3f}, p = {t['p']:.4g}, d_z = {t['d_z']:.3f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2))
+    return 0
+
+
+def cmd_run_job(args: argparse.Namespace) -> int:
+    from app.services.bc_jobs import BCError, run_job
+
+    try:
+        job = run_job(_db(), int(args.job))
+    except BCError as e:
+        raise UsageError(str(e)) from None
+    print(f"job {job['id']}: {job['status']}")
+    return 0 if job["status"] in ("done", "cancelled") else 1
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -155,6 +228,23 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--format", default="published", choices=["published", "csv"])
     sp.add_argument("--out", required=True)
     sp.set_defaults(func=cmd_export)
+
+    sp = sub.add_parser("train-bc", help="train a behavioural-cloning policy (progress bar)")
+    sp.add_argument("--study", required=True, help="HBF collection study id")
+    sp.add_argument("--dataset", required=True, choices=["natural", "guided"])
+    sp.add_argument("--epochs", type=int, default=500)
+    sp.add_argument("--seed", default="0", help="seed, or comma-separated seeds (stacked)")
+    sp.set_defaults(func=cmd_train_bc)
+
+    sp = sub.add_parser("evaluate-bc", help="imitation error of models on the WoZ runs")
+    sp.add_argument("models", nargs="+", help="one or two model ids")
+    sp.add_argument("--exclude-flag", action="append", help="leave out episodes with this flag")
+    sp.add_argument("--json", help="also write the results to this file")
+    sp.set_defaults(func=cmd_evaluate_bc)
+
+    sp = sub.add_parser("run-job", help="run a queued background job (started by the server)")
+    sp.add_argument("job")
+    sp.set_defaults(func=cmd_run_job)
 
     sp = sub.add_parser(
         "reproduce", help="import the published data into a fresh db, run every analysis"

@@ -7,7 +7,7 @@ from fastapi.staticfiles import StaticFiles
 
 from app.config import ROOT, Settings, get_settings
 from app.storage.db import Database
-from app.web import api, errors, pages, results
+from app.web import api, bc, errors, pages, results
 
 
 def create_app(settings: Settings | None = None, db: Database | None = None) -> FastAPI:
@@ -22,6 +22,7 @@ def create_app(settings: Settings | None = None, db: Database | None = None) -> 
     errors.install(application)
     application.include_router(api.router)
     application.include_router(results.router)
+    application.include_router(bc.router)
     application.include_router(pages.router)
     application.mount("/static", StaticFiles(directory=str(ROOT / "static")), name="static")
     return application

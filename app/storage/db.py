@@ -106,3 +106,19 @@ def get_database(settings: Settings | None = None) -> Database:
     if _db is None or _db.url != settings.database_url:
         _db = Database(settings.database_url, settings.sqlite_busy_timeout_ms)
     return _db
+
+
+def schema_problem(db: Database) -> str | None:
+    """None when the schema is at the latest revision, else what to do about it."""
+    from alembic.runtime.migration import MigrationContext
+    from alembic.script import ScriptDirectory
+
+    head = ScriptDirectory.from_config(alembic_config(db.url)).get_current_head()
+    with db.engine.connect() as conn:
+        current = MigrationContext.configure(conn).get_current_revision()
+    if current != head:
+        return (
+            f"database schema is at revision {current or 'none'}, not {head}: "
+            "run `python -m app migrate`"
+        )
+    return None

@@ -1,0 +1,466 @@
+"""Behavioural cloning in the product: datasets from the database, training as a background
+job in its own process, stored models, and their evaluation on the Wizard-of-Oz runs.
+
+A training job is a row in ``job``; the web server (or the CLI) starts ``python -m app
+run-job ID`` as a separate process, so training never blocks a request. The process writes its
+progress (epoch, loss curve) to the row, polls the row's ``cancel_requested`` flag between
+epochs, and on success stores one file + one ``bc_model`` row per trained (dataset, seed).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from sqlalchemy import select
+
+from app.config import ROOT, get_settings
+from app.domain import stats
+from app.domain.tasks import get_task
+from app.services.analyses import AnalysisSettings, LoadedEpisode, hbf_selection, load_study
+from app.storage import audit
+from app.storage.db import Database
+from app.storage.models import BCModel, Job, Study, utcnow
+
+DATASETS = ("natural", "guided")
+
+
+class BCError(ValueError):
+    """A request that cannot be trained or evaluated; the message says why."""
+
+
+@dataclass
+class TrainingSet:
+    name: str
+    study_id: int
+    episodes: list[LoadedEpisode]
+    subsample_seed: int | None
+    note: str
+
+    def snapshot(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "study_id": self.study_id,
+            "subsample_seed": self.subsample_seed,
+            "note": self.note,
+            "episodes": [
+                {"id": e.info.id, "content_hash": e.info.content_hash} for e in self.episodes
+            ],
+        }
+
+
+def training_set(
+    db: Database,
+    study_id: int,
+    dataset: str,
+    seed: int = 0,
+    episode_ids: Sequence[int] | None = None,
+    settings: AnalysisSettings | None = None,
+) -> TrainingSet:
+    """Γ_nat, Γ_guid^rep subsampled to |Γ_nat| with ``seed``, or an explicit selection.
+
+    Excluded and incomplete episodes are never used (load_study leaves them out).
+    """
+    settings = settings or AnalysisSettings()
+    data = load_study(db, study_id, settings)
+    if data.study["kind"] != "hbf_collection" and dataset != "selection":
+        raise BCError(f"study {study_id} is not an HBF collection study: use dataset 'selection'")
+    natural = [e for e in data.episodes if e.info.condition == "natural"]
+    if dataset == "natural":
+        return TrainingSet("natural", study_id, natural, None, "every natural demonstration")
+    if dataset == "guided":
+        curated = set(hbf_selection(db, study_id, settings)["curation"]["episode_ids"])
+        pool = [e for e in data.episodes if e.info.id in curated]
+        if len(pool) < len(natural):
+            raise BCError(
+                f"guided set has {len(pool)} demonstrations, fewer than the {len(natural)} natural"
+            )
+        rng = np.random.default_rng(seed)
+        pick = sorted(rng.choice(len(pool), size=len(natural), replace=False).tolist())
+        return TrainingSet(
+            "guided",
+            study_id,
+            [pool[i] for i in pick],
+            seed,
+            f"{len(natural)} of {len(pool)} curated guided demonstrations (random, seed {seed})",
+        )
+    if dataset == "selection":
+        wanted = set(episode_ids or [])
+        chosen = [e for e in data.episodes if e.info.id in wanted]
+        missing = wanted - {e.info.id for e in chosen}
+        if missing:
+            raise BCError(
+                f"episodes not usable for training (absent, excluded or incomplete): {sorted(missing)}"
+            )
+        if not chosen:
+            raise BCError("dataset 'selection' needs episode ids")
+        return TrainingSet("selection", study_id, chosen, None, f"{len(chosen)} chosen episodes")
+    raise BCError(f"unknown dataset {dataset!r}: natural, guided or selection")
+
+
+def _bc_dataset(ts: TrainingSet, window: int):
+    from app.bc.dataset import build_dataset
+
+    return build_dataset(
+        [e.arrays for e in ts.episodes],
+        window=window,
+        name=ts.name,
+        episode_ids=[str(e.info.id) for e in ts.episodes],
+    )
+
+
+def train_config(epochs: int = 500, **kw: Any):
+    from app.bc.train import TrainConfig
+
+    if epochs < 1:
+        raise BCError("epochs must be at least 1")
+    return TrainConfig(epochs=epochs, **kw)
+
+
+def models_dir(data_dir: Path | str | None = None) -> Path:
+    d = Path(data_dir or get_settings().data_dir) / "models"
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def train_and_store(
+    db: Database,
+    study_id: int,
+    datasets: Sequence[str],
+    seeds: Sequence[int],
+    epochs: int = 500,
+    job_id: int | None = None,
+    progress: Callable[[int, list[float]], None] | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    out_dir: Path | None = None,
+) -> list[int]:
+    """Train every (dataset, seed) stacked in one run; store each as file + bc_model row."""
+    from app.bc.train import train_policies
+    from app.services.reproduce import code_version
+
+    config = train_config(epochs)
+    sets = [(ds, seed, training_set(db, study_id, ds, seed)) for ds in datasets for seed in seeds]
+    # One BCDataset per distinct training set; train_policies trains each with every seed.
+    with db.read() as s:
+        task = get_task(s.get(Study, study_id).task)
+    bc_sets = [_bc_dataset(ts, task.window) for _, _, ts in sets]
+    # Each (dataset, seed) pair has its own subsample, so each is its own BCDataset trained
+    # with its own seed; pairs sharing a seed are stacked in one run.
+    trained_all = _train_pairs(
+        train_policies, bc_sets, [seed for _, seed, _ in sets], config, progress, should_stop
+    )
+    out_dir = out_dir or models_dir()
+    version = code_version()
+    ids = []
+    with db.write() as s:
+        for (ds, seed, ts), tp in zip(sets, trained_all, strict=True):
+            if tp.cancelled:
+                continue
+            row = BCModel(
+                study_id=study_id,
+                job_id=job_id,
+                name=f"{ds} BC (seed {seed})",
+                dataset=ds,
+                seed=seed,
+                path="",
+                file_sha256="",
+                hyperparameters=dict(tp.policy.metadata.get("hyperparameters", {}))
+                | {"epochs": epochs},
+                dataset_snapshot=ts.snapshot(),
+                loss_curve=[float(x) for x in tp.loss_curve],
+                train_seconds=float(tp.train_seconds),
+                code_version=version,
+            )
+            s.add(row)
+            s.flush()
+            path = out_dir / f"bc-{row.id}-{ds}-seed{seed}.pt"
+            tp.save(path)
+            row.path = str(path)
+            row.file_sha256 = _sha256(path)
+            ids.append(row.id)
+        audit.record(s, "bc", "train_bc", f"study:{study_id}", {"models": ids, "job": job_id})
+    return ids
+
+
+def _train_pairs(train_policies, bc_sets, seeds, config, progress, should_stop):
+    """train_policies trains the cross product datasets × seeds; here each dataset has its own
+    seed, so group the datasets by seed and run one stacked call per distinct seed set."""
+    by_seed: dict[int, list[int]] = {}
+    for i, seed in enumerate(seeds):
+        by_seed.setdefault(seed, []).append(i)
+    out: list[Any] = [None] * len(bc_sets)
+    for seed, idx in by_seed.items():
+        trained = train_policies(
+            [bc_sets[i] for i in idx], [seed], config, progress=progress, should_stop=should_stop
+        )
+        for i, tp in zip(idx, trained, strict=True):
+            out[i] = tp
+    return out
+
+
+def model_path(row: BCModel) -> Path:
+    return Path(row.path)
+
+
+def load_model(db: Database, model_id: int):
+    from app.bc.policy import load_policy
+
+    with db.read() as s:
+        row = s.get(BCModel, model_id)
+        if row is None:
+            raise BCError(f"model {model_id} not found")
+        path = model_path(row)
+        digest = row.file_sha256
+    if not path.is_file():
+        raise BCError(f"model {model_id}: file {path} missing")
+    if _sha256(path) != digest:
+        raise BCError(f"model {model_id}: file {path} does not match its sha256")
+    return load_policy(path)
+
+
+def wizard_of_oz_episodes(
+    db: Database, settings: AnalysisSettings | None = None, study_id: int | None = None
+) -> list[LoadedEpisode]:
+    settings = settings or AnalysisSettings()
+    with db.read() as s:
+        if study_id is None:
+            study_id = s.scalar(
+                select(Study.id).where(Study.kind == "evaluation").order_by(Study.id)
+            )
+        if study_id is None:
+            raise BCError("no evaluation study: nothing to test the models on")
+    data = load_study(db, study_id, settings)
+    return [e for e in data.episodes if e.info.condition == "wizard_of_oz"]
+
+
+def imitation_error_table(policy, episodes: Sequence[LoadedEpisode]) -> dict[str, float]:
+    """Mean e_imit per participant, e_imit = (1/T) Σ_t ‖π(s_t) − a_t‖ on their WoZ runs."""
+    from app.bc.evaluate import episode_imitation_error
+
+    by: dict[str, list[float]] = {}
+    for e in episodes:
+        err, _ = episode_imitation_error(policy, e.arrays)
+        by.setdefault(e.label, []).append(err)
+    return {k: float(np.mean(v)) for k, v in by.items()}
+
+
+def compare(
+    per_a: dict[str, float], per_b: dict[str, float], labels=("natural", "guided")
+) -> dict[str, Any]:
+    who = sorted(set(per_a) & set(per_b), key=lambda w: (len(w), w))
+    full = stats.paired_test(
+        [per_a[w] for w in who], [per_b[w] for w in who], ids=who, labels=labels
+    )
+    tt = full.get("t_test") or {}
+    return {
+        "t": tt.get("t"),
+        "df": full.get("df"),
+        "p": tt.get("p"),
+        "d_z": (full.get("effect_sizes") or {}).get("d_z", {}).get("value"),
+        "n": full.get("n"),
+        "full": full,
+    }
+
+
+def summarise(per: dict[str, float]) -> dict[str, Any]:
+    v = np.asarray(list(per.values()), float)
+    return {
+        "e_imit_mean": float(v.mean()) if len(v) else None,
+        "e_imit_sd": float(v.std(ddof=1)) if len(v) > 1 else None,
+        "per_participant": per,
+    }
+
+
+def evaluate_models(
+    db: Database, model_ids: Sequence[int], exclude_flags: Sequence[str] = ()
+) -> dict[str, Any]:
+    episodes = wizard_of_oz_episodes(db, AnalysisSettings(exclude_flags=tuple(exclude_flags)))
+    out: dict[str, Any] = {"models": {}, "n_test_episodes": len(episodes)}
+    tables = []
+    for mid in model_ids:
+        per = imitation_error_table(load_model(db, mid), episodes)
+        tables.append(per)
+        out["models"][str(mid)] = summarise(per)
+    if len(tables) == 2:
+        out["test"] = compare(
+            tables[0], tables[1], labels=(f"model {model_ids[0]}", f"model {model_ids[1]}")
+        )
+    return out
+
+
+def reproduce_hook(epochs: int = 500, seeds: Sequence[int] = (0,)):
+    """For ``reproduce``: train natural and guided BC for each seed, evaluate on the WoZ runs,
+    and compare the seed-averaged per-participant errors."""
+
+    def hook(db: Database, study_ids: dict[str, int], _context: dict[str, Any]) -> dict[str, Any]:
+        t0 = time.perf_counter()
+        out_dir = Path(db.url.removeprefix("sqlite:///")).parent / "models"
+        out_dir.mkdir(parents=True, exist_ok=True)
+        ids = train_and_store(
+            db, study_ids["hbf_collection"], DATASETS, seeds, epochs, out_dir=out_dir
+        )
+        train_seconds = time.perf_counter() - t0
+        from app.bc.policy import load_policy
+
+        episodes = wizard_of_oz_episodes(db, study_id=study_ids["evaluation"])
+        per: dict[str, list[dict[str, float]]] = {d: [] for d in DATASETS}
+        with db.read() as s:
+            rows = [s.get(BCModel, i) for i in ids]
+        for row in rows:
+            per[row.dataset].append(imitation_error_table(load_policy(row.path), episodes))
+        avg = {
+            d: {w: float(np.mean([t[w] for t in tables])) for w in tables[0]}
+            for d, tables in per.items()
+        }
+        test = compare(avg["natural"], avg["guided"])
+        return {
+            "natural": summarise(avg["natural"]),
+            "guided": summarise(avg["guided"]),
+            "test": {k: test[k] for k in ("t", "df", "p", "d_z", "n")},
+            "seeds": list(seeds),
+            "epochs": epochs,
+            "train_seconds": round(train_seconds, 2),
+            "model_ids": ids,
+            "per_seed": {
+                d: [summarise(t)["e_imit_mean"] for t in tables] for d, tables in per.items()
+            },
+        }
+
+    return hook
+
+
+# -- background jobs --------------------------------------------------------------------------
+
+
+def create_job(db: Database, kind: str, params: dict[str, Any], actor: str = "cli") -> int:
+    with db.write() as s:
+        job = Job(kind=kind, status="queued", params=params, progress={})
+        s.add(job)
+        s.flush()
+        audit.record(s, actor, "job_created", f"job:{job.id}", {"kind": kind, "params": params})
+        return job.id
+
+
+def spawn_job(job_id: int, database_url: str, data_dir: Path | str) -> int:
+    """Run the job in its own process (survives the request and a server restart)."""
+    env = dict(os.environ, APP_DATABASE_URL=database_url, APP_DATA_DIR=str(data_dir))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "app", "run-job", str(job_id)],
+        cwd=str(ROOT),
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    return proc.pid
+
+
+def request_cancel(db: Database, job_id: int) -> dict[str, Any]:
+    with db.write() as s:
+        job = s.get(Job, job_id)
+        if job is None:
+            raise BCError(f"job {job_id} not found")
+        if job.status in ("done", "failed", "cancelled"):
+            return job_dict(job)
+        job.cancel_requested = True
+        if job.status == "queued":
+            job.status = "cancelled"
+            job.finished_at = utcnow()
+        return job_dict(job)
+
+
+def job_dict(job: Job) -> dict[str, Any]:
+    return {
+        "id": job.id,
+        "kind": job.kind,
+        "status": job.status,
+        "params": job.params,
+        "progress": job.progress,
+        "result": job.result,
+        "error": job.error,
+        "cancel_requested": job.cancel_requested,
+        "created_at": job.created_at.isoformat() if job.created_at else None,
+        "started_at": job.started_at.isoformat() if job.started_at else None,
+        "finished_at": job.finished_at.isoformat() if job.finished_at else None,
+    }
+
+
+def get_job(db: Database, job_id: int) -> dict[str, Any]:
+    with db.read() as s:
+        job = s.get(Job, job_id)
+        if job is None:
+            raise BCError(f"job {job_id} not found")
+        return job_dict(job)
+
+
+def run_job(
+    db: Database, job_id: int, on_progress: Callable[[int, int, list[float]], None] | None = None
+) -> dict[str, Any]:
+    """Execute a queued train_bc job in this process."""
+    with db.write() as s:
+        job = s.get(Job, job_id)
+        if job is None:
+            raise BCError(f"job {job_id} not found")
+        if job.status != "queued":
+            raise BCError(f"job {job_id} is {job.status}, not queued")
+        job.status, job.started_at, job.pid = "running", utcnow(), os.getpid()
+        params = dict(job.params)
+    epochs = int(params.get("epochs", 500))
+    last = {"t": 0.0, "cancel": False, "checked": 0.0}
+
+    def progress(epoch: int, losses) -> None:
+        losses = [float(x) for x in losses]
+        if on_progress:
+            on_progress(epoch, epochs, losses)
+        now = time.monotonic()
+        # Throttled: the dashboard polls twice a second; writing every epoch would be waste.
+        if now - last["t"] >= 0.5 or epoch >= epochs:
+            last["t"] = now
+            with db.write() as s:
+                j = s.get(Job, job_id)
+                curve = list(j.progress.get("loss_curve", []))
+                curve.append([epoch, losses])
+                j.progress = {"epoch": epoch, "epochs": epochs, "loss_curve": curve[-600:]}
+                j.heartbeat_at = utcnow()
+
+    def should_stop() -> bool:
+        now = time.monotonic()
+        if now - last["checked"] >= 0.5:
+            last["checked"] = now
+            with db.read() as s:
+                last["cancel"] = bool(s.get(Job, job_id).cancel_requested)
+        return last["cancel"]
+
+    try:
+        ids = train_and_store(
+            db,
+            int(params["study_id"]),
+            params.get("datasets", list(DATASETS)),
+            [int(x) for x in params.get("seeds", [0])],
+            epochs,
+            job_id=job_id,
+            progress=progress,
+            should_stop=should_stop,
+        )
+        status = "cancelled" if last["cancel"] else "done"
+        result = {"model_ids": ids}
+        error = None
+    except Exception as e:  # noqa: BLE001 - any failure is recorded on the job row
+        status, result, error = "failed", None, f"{type(e).__name__}: {e}"
+    with db.write() as s:
+        j = s.get(Job, job_id)
+        j.status, j.result, j.error, j.finished_at = status, result, error, utcnow()
+        audit.record(s, "bc", f"job_{status}", f"job:{job_id}", {"result": result})
+        return job_dict(j)

@@ -1,0 +1,274 @@
+"""NaoqiPepper against a NAOqi stand-in served over the real qi protocol.
+
+The stand-in runs in its own process (this file run as a script), so a test can kill it
+the way a robot drops off the network. Its ALMotion is a SimulatedPepper in real time,
+and ALSystem reports a configurable NAOqi version.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if __name__ == "__main__":
+    sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from app.controller import kinematics as kin  # noqa: E402
+from app.controller.naoqi_pepper import NaoqiPepper, parse_version, robot_url  # noqa: E402
+from app.controller.robot import (  # noqa: E402
+    RobotDisconnected,
+    RobotError,
+    RobotNotConnected,
+    RobotTimeout,
+)
+
+# Effector points the stand-in reports, as in NAOqi (kinematics.py docstring).
+STAND_IN_POINTS = {"RArm": kin.HAND_POINT_R_GRIPPER, "RHand": kin.HAND_POINT_R_HAND}
+
+
+class StandInMotion:
+    """The ALMotion methods NaoqiPepper uses, backed by a real-time SimulatedPepper."""
+
+    def __init__(self, version: str, slow_s: float) -> None:
+        from app.controller.sim_pepper import SimulatedPepper
+
+        self.sim = SimulatedPepper()
+        self.sim.connect()
+        self._version = version
+        self._slow_s = slow_s
+        self._stiffness = {n: 1.0 for n in kin.JOINT_NAMES}
+
+    def setAngles(self, names, angles, speed):  # noqa: N802 - NAOqi's name
+        self.sim.setAngles(list(names), list(angles), speed)
+
+    def getAngles(self, names, use_sensors):  # noqa: N802
+        time.sleep(self._slow_s)
+        return self.sim.getAngles(list(names), bool(use_sensors))
+
+    def setStiffnesses(self, names, value):  # noqa: N802
+        self.sim.setStiffnesses(list(names), value)
+        for n in names:
+            self._stiffness[n] = float(value)
+
+    def getStiffnesses(self, names):  # noqa: N802
+        return [self._stiffness[n] for n in names]
+
+    def getPosition(self, name, frame, use_sensors):  # noqa: N802
+        if frame not in (1, 2):
+            raise RuntimeError(f"stand-in serves FRAME_WORLD/FRAME_ROBOT only, not {frame}")
+        q = np.array(self.sim.getAngles(list(kin.JOINT_NAMES), bool(use_sensors)))
+        pos, rot = kin.forward_kinematics(q, STAND_IN_POINTS[name])
+        return [float(v) for v in np.r_[pos, kin.rotation_to_wxyz(rot)]]
+
+    def version(self):
+        return self._version
+
+
+class StandInSystem:
+    def __init__(self, version: str) -> None:
+        self._version = version
+
+    def systemVersion(self):  # noqa: N802
+        return self._version
+
+
+def serve(url: str, version: str, with_system: bool, slow_s: float) -> None:
+    import qi
+
+    session = qi.Session()
+    session.listenStandalone(url)
+    session.registerService("ALMotion", StandInMotion(version, slow_s))
+    if with_system:
+        session.registerService("ALSystem", StandInSystem(version))
+    print("ENDPOINT", session.endpoints()[0], flush=True)
+    threading.Event().wait()
+
+
+class Server:
+    def __init__(self, port: int = 0, version: str = "2.5.10.7", system: bool = True,
+                 slow_s: float = 0.0) -> None:  # fmt: skip
+        cmd = [sys.executable, __file__, "--serve", f"tcp://127.0.0.1:{port}",
+               "--version", version, "--slow", str(slow_s)]  # fmt: skip
+        if not system:
+            cmd.append("--no-system")
+        env = dict(os.environ, PYTHONPATH=str(ROOT))
+        self.proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env
+        )
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:  # qi logs to stdout too; wait for our line
+            if line.startswith("ENDPOINT"):
+                self.url = line.split()[1]
+                break
+        else:
+            raise RuntimeError(f"stand-in did not start (rc {self.proc.wait()})")
+        self.port = int(self.url.rsplit(":", 1)[1])
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            os.kill(self.proc.pid, signal.SIGKILL)
+            self.proc.wait()
+
+
+@pytest.fixture
+def server():
+    servers: list[Server] = []
+
+    def start(**kw) -> Server:
+        s = Server(**kw)
+        servers.append(s)
+        return s
+
+    yield start
+    for s in servers:
+        s.kill()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_url_and_version_parsing():
+    assert robot_url("192.168.1.10") == "tcp://192.168.1.10:9559"
+    assert robot_url("10.0.0.2:9503") == "tcp://10.0.0.2:9503"
+    assert robot_url("tcp://pepper.local:9559") == "tcp://pepper.local:9559"
+    assert parse_version("2.5.10.7") == (2, 5)
+    with pytest.raises(RobotError, match="version"):
+        parse_version("unknown")
+
+
+def test_observe_act_and_stiffness(server):
+    import qi
+
+    srv = server()
+    robot = NaoqiPepper(srv.url)
+    with pytest.raises(RobotNotConnected):
+        robot.observe()
+    robot.connect()
+    try:
+        assert robot.version == "2.5.10.7"
+        obs = robot.observe()
+        assert np.allclose(obs.joints, kin.HOME_POSE)
+        pos, ori = kin.hand_pose(obs.joints, kin.HAND_POINT_R_GRIPPER)
+        assert np.allclose(obs.hand_position, pos) and np.allclose(obs.hand_orientation, ori)
+
+        target = kin.HOME_POSE + np.array([-0.3, -0.1, 0.2, 0.3, 0.4, 9.0])  # HipRoll clamps
+        sent = robot.send_action(target, 1.0)
+        assert sent[5] == pytest.approx(kin.UPPER[5])
+        deadline = time.monotonic() + 3.0
+        while time.monotonic() < deadline and not np.allclose(robot.observe().joints, sent):
+            time.sleep(0.05)
+        assert np.allclose(robot.observe().joints, sent, atol=1e-9)
+
+        robot.set_stiffness(0.0)
+        raw = qi.Session()
+        raw.connect(srv.url)
+        assert raw.service("ALMotion").getStiffnesses(list(kin.JOINT_NAMES)) == [0.0] * 6
+        raw.close()
+    finally:
+        robot.disconnect()
+    assert not robot.connected
+
+
+def test_closed_port_fails_fast_and_clearly():
+    url = f"tcp://127.0.0.1:{_free_port()}"
+    robot = NaoqiPepper(url, connect_timeout_s=5.0)
+    t0 = time.monotonic()
+    with pytest.raises(
+        RobotError, match=r"cannot connect to Pepper at tcp://127\.0\.0\.1:\d+: .*refused"
+    ):
+        robot.connect()
+    assert time.monotonic() - t0 < 1.0
+
+
+def test_silent_peer_hits_the_connect_timeout():
+    """A TCP port that accepts but never speaks qi: connect must give up at the deadline."""
+    listener = socket.socket()
+    listener.bind(("127.0.0.1", 0))
+    listener.listen(1)
+    try:
+        robot = NaoqiPepper(f"tcp://127.0.0.1:{listener.getsockname()[1]}", connect_timeout_s=0.5)
+        t0 = time.monotonic()
+        with pytest.raises(RobotError, match="cannot connect"):
+            robot.connect()
+        assert 0.4 < time.monotonic() - t0 < 3.0
+    finally:
+        listener.close()
+
+
+@pytest.mark.parametrize("version", ["1.14.5", "2.10.1", "3.0.0"])
+def test_unsupported_version_is_refused(server, version):
+    srv = server(version=version)
+    with pytest.raises(RobotError, match=rf"NAOqi {version} .* not supported"):
+        NaoqiPepper(srv.url).connect()
+
+
+def test_version_from_almotion_without_alsystem(server):
+    srv = server(version="2.9.5.172", system=False)
+    robot = NaoqiPepper(srv.url)
+    robot.connect()
+    assert robot.version == "2.9.5.172"
+    robot.disconnect()
+
+
+def test_call_deadline(server):
+    srv = server(slow_s=2.0)
+    robot = NaoqiPepper(srv.url, call_timeout_s=0.3)
+    robot.connect()
+    with pytest.raises(RobotTimeout, match="did not answer getAngles within 0.3 s"):
+        robot.observe()
+    with pytest.raises(RobotDisconnected):
+        robot.send_action(kin.HOME_POSE, 0.5)
+    robot.disconnect()
+
+
+def test_server_killed_mid_episode_then_reconnect(server):
+    srv = server()
+    robot = NaoqiPepper(srv.url, call_timeout_s=1.0)
+    robot.connect()
+    target = kin.HOME_POSE.copy()
+    for step in range(6):
+        robot.observe()
+        target[0] -= 0.05
+        robot.send_action(target, 0.2)
+        if step == 2:
+            srv.kill()
+            with pytest.raises(RobotDisconnected, match="lost"):
+                for _ in range(3):  # the loss may show on the first call or the next one
+                    robot.observe()
+                    robot.send_action(target, 0.2)
+            break
+    assert not robot.connected
+    with pytest.raises(RobotDisconnected, match="reconnect"):
+        robot.observe()
+    with pytest.raises(RobotError, match="cannot connect"):
+        robot.reconnect()  # nobody listens yet
+
+    server(port=srv.port)  # the robot comes back on the same address
+    robot.reconnect()
+    assert robot.connected
+    assert np.allclose(robot.observe().joints, kin.HOME_POSE)  # a fresh robot at home
+    robot.disconnect()
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--serve", required=True)
+    ap.add_argument("--version", default="2.5.10.7")
+    ap.add_argument("--no-system", action="store_true")
+    ap.add_argument("--slow", type=float, default=0.0)
+    a = ap.parse_args()
+    serve(a.serve, a.version, not a.no_system, a.slow)
