@@ -194,3 +194,20 @@ def test_reproduce_writes_report_and_results(published_dir, tmp_path, capsys):
     assert "HBF selection" in html and "Manipulation check" in html and "<svg" in html
     assert 'href="/static' not in html  # self-contained: opens from disk
     assert main(["reproduce", str(tmp_path / "nope"), "--out", str(out), "--no-bc"]) == 2
+
+
+def test_cached_results_follow_a_new_rating(imported_db, client_for):
+    from app.storage import repo
+
+    c = client_for(imported_db)
+    sid = _sid(imported_db, "rbf_interpretation")
+    before = c.get(f"/api/studies/{sid}/results").json()
+    assert before["n_ratings"] == 0
+    with imported_db.read() as s:
+        info = repo.list_episodes(s, sid)[0][0]
+    r = c.post(
+        f"/api/sessions/{info.session_id}/ratings",
+        json={"value": 2, "client_request_id": "cache-test-0001", "episode_id": info.id},
+    )
+    assert r.status_code == 201
+    assert c.get(f"/api/studies/{sid}/results").json()["n_ratings"] == 1

@@ -15,13 +15,14 @@ carries the settings it used and the episodes or participants it left out, with 
 from __future__ import annotations
 
 import math
+import threading
 from collections import defaultdict
 from dataclasses import asdict, dataclass, field, replace
 from itertools import combinations
 from typing import Any, Literal
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import func, select
 
 from app.domain import stats
 from app.domain.features import DiversionPair, manipulation_check, normalise
@@ -29,7 +30,7 @@ from app.domain.laplacian import laplacian_score, select_representative
 from app.domain.tasks import get_task
 from app.storage import repo
 from app.storage.db import Database
-from app.storage.models import Episode, Rating, Study
+from app.storage.models import AuditEvent, Episode, Rating, Study
 
 POLICIES = ("wizard_of_oz", "natural_bc", "guided_bc")
 
@@ -458,16 +459,42 @@ def evaluation(
     )
 
 
+_CACHE: dict[tuple, dict[str, Any]] = {}
+_CACHE_LOCK = threading.Lock()
+
+
 def study_results(
     db: Database, study_id: int, settings: AnalysisSettings | None = None
 ) -> dict[str, Any]:
-    """The results of whichever analysis fits the study's kind."""
+    """The results of whichever analysis fits the study's kind.
+
+    Cached per (database, study, settings, latest audit event): every change that can alter a
+    result (import, rating, exclusion, episode recorded) writes an audit event, so a new event
+    invalidates the cache and an unchanged database answers from memory.
+    """
     settings = settings or AnalysisSettings()
     with db.read() as s:
         st = s.get(Study, study_id)
         if st is None:
             raise LookupError(f"study {study_id} not found")
         kind = st.kind
+        last = s.scalar(select(func.max(AuditEvent.id)))
+    key = (db.url, study_id, settings, last)
+    with _CACHE_LOCK:
+        hit = _CACHE.get(key)
+    if hit is not None:
+        return hit
+    out = _study_results(db, study_id, kind, settings)
+    with _CACHE_LOCK:
+        if len(_CACHE) > 64:
+            _CACHE.clear()
+        _CACHE[key] = out
+    return out
+
+
+def _study_results(
+    db: Database, study_id: int, kind: str, settings: AnalysisSettings
+) -> dict[str, Any]:
     if kind == "hbf_collection":
         return {"kind": kind, **hbf_selection(db, study_id, settings)}
     if kind == "rbf_interpretation":

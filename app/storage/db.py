@@ -8,7 +8,8 @@ block writers (WAL).
 from __future__ import annotations
 
 from collections.abc import Iterator
-from contextlib import contextmanager
+import threading
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 from sqlalchemy import Engine, create_engine, event
@@ -62,11 +63,15 @@ class Database:
         self.engine = make_engine(url, busy_timeout_ms)
         self._write = sessionmaker(self.engine, expire_on_commit=False)
         self._read = sessionmaker(self.engine.execution_options(readonly=True))
+        # Threads of one process queue here, in order, instead of polling SQLite's busy
+        # handler (whose back-off sleeps give a long latency tail); other processes (the
+        # controller) still wait on BEGIN IMMEDIATE with the busy timeout.
+        self._write_lock = threading.Lock() if is_sqlite(url) else nullcontext()
 
     @contextmanager
     def write(self) -> Iterator[Session]:
         """A write transaction: committed on success, rolled back on any exception."""
-        with self._write() as s, s.begin():
+        with self._write_lock, self._write() as s, s.begin():
             yield s
 
     @contextmanager

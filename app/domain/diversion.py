@@ -1,0 +1,417 @@
+"""Diversion transforms of the RBF interpreter (FRAMEWORK.md Module 2), one per fist-bump RBF.
+
+In diversion mode the puppet diverges from the performer along one RBF only, so that the
+divergence ratio r_div = |φ_nor − φ_div| / |φ_nor| takes the study's value. Each transform is a
+small stateful object fed one step at a time (``step(performer_joints, human_hand)`` → the
+puppet's joint targets). It is *causal*: a step only uses the performer and human streams up to
+and including that step, so the same object runs in the live control loop and offline over a
+recorded episode.
+
+Sizes and how they follow from r_div (r below; "steps" are control steps). Phase events are found
+by running the task's own offline segmentation (:func:`app.domain.segmentation.segment`, with the
+task's parameters) on the part of each stream seen so far, so the online estimate of φ_nor uses the
+same definition as the RBF itself.
+
+* **RBF-1, reach delay.** φ = robot reach onset − human reach onset. The performer's reach is
+  *triggered* at the first step whose hand displacement from the previous step reaches the robot's
+  ``still_speed``. From then the puppet holds the pose of the step before and, after D steps,
+  replays the performer delayed by D: the puppet stream is the performer stream with that pose
+  repeated D times, so φ_div = φ_nor + D exactly. D = round(r · |φ̂_nor|) with
+  φ̂_nor = (performer onset, walked back over moving steps as the segmentation does) − (human
+  reach onset from the human stream so far). When the human has not been seen reaching yet (the
+  robot moved first) the puppet keeps holding until the human onset appears; if more than D steps
+  have passed by then, the delay is what has passed (an overshoot, reported in ``info()``), and
+  after ``max_pending_steps`` without a human onset the hold is released.
+* **RBF-2, reach velocity.** The puppet replays the performer time-warped at rate ρ = 1 − r from
+  the reach trigger: the same path in ρ⁻¹ times the time, so the mean reach speed is ρ · φ_nor and
+  the ratio is r whatever the stream (joint targets are interpolated linearly between recorded
+  steps). Only slowing is possible online (a faster replay would need future performer steps).
+  Once the replay reaches the performer's hold it catches up: if the performer still holds, the
+  puppet follows it live again; if it has already withdrawn, the puppet replays the withdrawal
+  delayed from its last hold pose.
+* **RBF-3, bump position offset.** φ = mean distance between the human fist and the robot fist
+  while both hold. While the performer's hand is away from home (beyond the robot's
+  ``away_threshold``, the segmentation's excursion, which contains every hold step) and a human
+  hand is known, joint offsets δ on ``offset_joints`` (default RShoulderPitch, RElbowRoll, as in the
+  authors' diversion) are solved each step so that the puppet hand lies at (1 + r) (or 1 − r)
+  times the current performer-to-human distance: the minimum-norm δ for that scalar constraint, by
+  Gauss-Newton on a numerical gradient of the distance. Per step d_div = (1 ± r) d_nor, so the mean
+  over any common set of hold steps has ratio r. Distances are taken in the frame the RBF uses
+  (``robot_hand_in_base_frame``: heading of the first step, re-anchored at ``anchor``).
+* **RBF-4, torso movement.** HipRoll is scaled about its first value h0: h0 + k (h − h0) with
+  k = 1 − r (``direction`` −1, default: the published diverted runs show less hip motion,
+  DATA-FORMAT.md §4) or 1 + r. The RBF (mean absolute deviation from the episode mean, or from
+  the first value) is homogeneous under this affine map, so φ_div = k φ_nor exactly.
+* **RBF-5, fist orientation.** φ = mean RWristYaw over the robot's hold steps. While the
+  performer's hand is away from home, RWristYaw becomes yaw + direction · r · |yaw|; when yaw keeps
+  one sign over the hold (it does in the published holds), the mean moves by exactly r |φ_nor|.
+  The hand point lies on the wrist-yaw axis, so the hand position and the segmentation do not
+  change.
+* **RBF-6, withdraw delay.** φ = robot withdraw onset − human withdraw onset. The trigger is the
+  first step at which the segmentation of the performer stream so far shows its hold ended; the
+  puppet then holds the pose of the step before for D steps and replays the performer delayed by
+  D, with D = round(r · |φ̂_nor|) and φ̂_nor from the performer's and the human's hold ends seen so
+  far (pending, as for RBF-1, while the human has not withdrawn yet).
+
+Rounding D to whole steps bounds the error of RBF-1/RBF-6 by half a step; since many published
+delays are only 1-4 steps, the realised ratio of a single episode can be far from r even when the
+transform does exactly what it should. Every choice is a field of :class:`DiversionParams`.
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from app.domain.segmentation import robot_hand_in_base_frame, segment
+from app.domain.tasks.fistbump import FISTBUMP, HIPROLL, RWRISTYAW, FistBumpParams
+
+# joints (6,) -> (hand position (3,), hand orientation wx, wy, wz (3,)); the controller passes
+# its forward kinematics, so this module stays free of robot code.
+HandFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+RBF_IDS = tuple(f.id for f in FISTBUMP.rbfs)
+_LOWER = np.array([j.lower for j in FISTBUMP.joints])
+_UPPER = np.array([j.upper for j in FISTBUMP.joints])
+
+
+@dataclass(frozen=True)
+class DiversionParams:
+    r_div: float = 0.5
+    # +1: the RBF's value grows (farther, later, more rotated); -1: it shrinks. None: the
+    # transform's default (RBF-2 and RBF-4: -1, the others: +1).
+    direction: int | None = None
+    features: FistBumpParams = field(default_factory=FistBumpParams)
+    # RBF-1/RBF-6: release the hold after this many steps without a human onset.
+    max_pending_steps: int = 20
+    # RBF-3: joints offset to move the fist (indices in the action order) and the solver.
+    offset_joints: tuple[int, ...] = (0, 3)
+    ik_iterations: int = 12
+    ik_tolerance: float = 1e-4  # m
+    ik_epsilon: float = 1e-5  # rad, finite-difference step
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.r_div):
+            raise ValueError("r_div must be > 0")
+        if self.direction not in (None, -1, 1):
+            raise ValueError("direction must be -1, +1 or None")
+        if self.max_pending_steps < 0 or self.ik_iterations < 1:
+            raise ValueError("max_pending_steps must be >= 0 and ik_iterations >= 1")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "r_div": self.r_div,
+            "direction": self.direction,
+            "features": self.features.to_dict(),
+            "max_pending_steps": self.max_pending_steps,
+            "offset_joints": list(self.offset_joints),
+            "ik_iterations": self.ik_iterations,
+            "ik_tolerance": self.ik_tolerance,
+            "ik_epsilon": self.ik_epsilon,
+        }
+
+
+def clamp_joints(q: np.ndarray) -> np.ndarray:
+    return np.clip(q, _LOWER, _UPPER)
+
+
+class Diversion(abc.ABC):
+    """One RBF's transform of the performer stream into puppet targets."""
+
+    rbf: str = ""
+    default_direction: int = 1
+
+    def __init__(self, hand: HandFn, params: DiversionParams | None = None) -> None:
+        self.hand = hand
+        self.params = params or DiversionParams()
+        self.direction = self.params.direction or self.default_direction
+        self.reset()
+
+    def reset(self) -> None:
+        self.t = -1
+        self._perf: list[np.ndarray] = []
+        self._hand: list[np.ndarray] = []
+        self._ori: list[np.ndarray] = []
+        self._human: list[np.ndarray] = []  # gaps filled with the last known hand
+        self._human_seen = False
+        self.events: dict[str, Any] = {}
+
+    @property
+    def r(self) -> float:
+        return self.params.r_div
+
+    def step(self, performer: np.ndarray, human_hand: np.ndarray | None = None) -> np.ndarray:
+        """Puppet targets for this step, from the performer's joints and the human hand."""
+        q = np.asarray(performer, dtype=np.float64).reshape(6)
+        self.t += 1
+        pos, ori = self.hand(q)
+        self._perf.append(q)
+        self._hand.append(np.asarray(pos, dtype=np.float64))
+        self._ori.append(np.asarray(ori, dtype=np.float64))
+        if human_hand is not None and np.all(np.isfinite(human_hand)):
+            self._human.append(np.asarray(human_hand, dtype=np.float64).reshape(3))
+            self._human_seen = True
+        elif self._human:
+            self._human.append(self._human[-1])
+        return clamp_joints(self._command(q))
+
+    @abc.abstractmethod
+    def _command(self, q: np.ndarray) -> np.ndarray: ...
+
+    def info(self) -> dict[str, Any]:
+        """The sizes chosen and the events seen (for the episode's record)."""
+        return {"rbf": self.rbf, "direction": self.direction, **self.params.to_dict(),
+                **self.events}  # fmt: skip
+
+    # -- shared online estimates ---------------------------------------------------------------
+    def _robot_seg(self):
+        return segment(np.asarray(self._hand), self.params.features.robot)
+
+    def _human_seg(self):
+        if len(self._human) < 2:
+            return None
+        return segment(np.asarray(self._human), self.params.features.human)
+
+    def _moved(self) -> bool:
+        """The performer hand moved at least still_speed since the previous step."""
+        if self.t < 1:
+            return False
+        d = np.linalg.norm(self._hand[-1] - self._hand[-2])
+        return bool(d >= self.params.features.robot.still_speed)
+
+    def _onset_walked_back(self) -> int:
+        """The robot reach onset as the segmentation would place it, seen from this step."""
+        p = np.asarray(self._hand)
+        speed = np.linalg.norm(np.gradient(p, axis=0), axis=1) if len(p) > 1 else np.zeros(1)
+        rs = self.t
+        while rs > 0 and speed[rs - 1] >= self.params.features.robot.still_speed:
+            rs -= 1
+        return rs
+
+    def _away(self) -> bool:
+        away = self.params.features.robot.away_threshold
+        return bool(np.linalg.norm(self._hand[-1] - self._hand[0]) > away)
+
+
+class _HoldThenDelay(Diversion):
+    """Shared by RBF-1 and RBF-6: hold the pose before a trigger for D steps, then delay by D."""
+
+    def reset(self) -> None:
+        super().reset()
+        self.trigger: int | None = None
+        self.robot_event: int | None = None
+        self.delay: int | None = None
+
+    @abc.abstractmethod
+    def _detect_trigger(self) -> int | None:
+        """The performer's event step (as the RBF defines it) when triggered now, else None."""
+
+    @abc.abstractmethod
+    def _human_event(self) -> int | None: ...
+
+    def _command(self, q: np.ndarray) -> np.ndarray:
+        if self.trigger is None:
+            event = self._detect_trigger()
+            if event is None:
+                return q
+            self.trigger, self.robot_event = self.t, event
+            self.events.update(trigger_step=self.t, robot_event_step=event)
+        held = self.t - self.trigger  # steps held so far, this one excluded
+        if self.delay is None:
+            human = self._human_event()
+            if human is not None:
+                phi = self.robot_event - human
+                wanted = int(math.floor(self.r * abs(phi) + 0.5))
+                self.delay = max(wanted, held)
+                self.events.update(
+                    phi_nor_estimate_steps=phi, delay_wanted_steps=wanted,
+                    delay_steps=self.delay, overshoot_steps=self.delay - wanted,
+                )  # fmt: skip
+            elif held >= self.params.max_pending_steps:
+                self.delay = held
+                self.events.update(delay_steps=held, released="no human onset seen")
+        if self.delay is None or self.t < self.trigger + self.delay:
+            return self._perf[self.trigger - 1]
+        return self._perf[self.t - self.delay]
+
+
+class DelayReach(_HoldThenDelay):
+    rbf = "RBF-1"
+
+    def _detect_trigger(self) -> int | None:
+        return self._onset_walked_back() if self._moved() else None
+
+    def _human_event(self) -> int | None:
+        seg = self._human_seg()
+        return None if seg is None else seg.reach_start
+
+
+class DelayWithdraw(_HoldThenDelay):
+    rbf = "RBF-6"
+
+    def _detect_trigger(self) -> int | None:
+        if self.t < 2:
+            return None
+        return self._robot_seg().hold_end
+
+    def _human_event(self) -> int | None:
+        seg = self._human_seg()
+        return None if seg is None else seg.hold_end
+
+
+class SlowReach(Diversion):
+    rbf = "RBF-2"
+    default_direction = -1
+
+    def __init__(self, hand: HandFn, params: DiversionParams | None = None) -> None:
+        super().__init__(hand, params)
+        if self.direction != -1:
+            raise ValueError(
+                "RBF-2 can only slow the reach online (a faster replay needs the future)"
+            )
+        self.rate = 1.0 - self.r
+        if not self.rate > 0:
+            raise ValueError("RBF-2 needs r_div < 1 (rate 1 - r_div must be positive)")
+
+    def reset(self) -> None:
+        super().reset()
+        self.trigger: int | None = None
+        self.lag: int | None = None  # after catching up: None = live, else replay lag
+        self.caught_up = False
+
+    def _interp(self, s: float) -> np.ndarray:
+        i = int(math.floor(s))
+        f = s - i
+        j = min(i + 1, self.t)
+        return (1.0 - f) * self._perf[i] + f * self._perf[j]
+
+    def _command(self, q: np.ndarray) -> np.ndarray:
+        if self.trigger is None:
+            if not self._moved():
+                return q
+            self.trigger = self.t
+            self.events.update(trigger_step=self.t, rate=self.rate)
+        if self.caught_up:
+            return q if self.lag is None else self._perf[self.t - self.lag]
+        s = (self.trigger - 1) + self.rate * (self.t - self.trigger + 1)
+        seg = self._robot_seg()
+        if seg.hold_start is not None and s >= seg.hold_start:
+            self.caught_up = True
+            self.events.update(caught_up_step=self.t)
+            if seg.hold_end is None:
+                return q
+            self.lag = self.t - (seg.hold_end - 1)
+            self.events.update(withdraw_lag_steps=self.lag)
+            return self._perf[self.t - self.lag]
+        return self._interp(s)
+
+
+class OffsetPosition(Diversion):
+    rbf = "RBF-3"
+
+    def reset(self) -> None:
+        super().reset()
+        self.offset = np.zeros(6)
+        self.offset_steps = 0
+        self.unsolved_steps = 0
+
+    def _base(self, pos: np.ndarray) -> np.ndarray:
+        """A hand position in the frame RBF-3 compares it in (home = step 0)."""
+        track = np.stack([self._hand[0], pos])
+        ori = np.stack([self._ori[0], self._ori[0]])
+        return robot_hand_in_base_frame(track, ori, self.params.features.anchor, 0)[1]
+
+    def _distance(self, q: np.ndarray, human: np.ndarray) -> float:
+        return float(np.linalg.norm(self._base(self.hand(q)[0]) - human))
+
+    def _command(self, q: np.ndarray) -> np.ndarray:
+        if not (self._away() and self._human_seen):
+            self.offset = np.zeros(6)
+            return q
+        human = self._human[-1]
+        p = self.params
+        d_nor = float(np.linalg.norm(self._base(self._hand[-1]) - human))
+        target = d_nor * (1.0 + self.direction * self.r)
+        idx = list(p.offset_joints)
+        delta = np.zeros(6)
+        d = d_nor
+        for _ in range(p.ik_iterations):
+            if abs(d - target) < p.ik_tolerance:
+                break
+            grad = np.zeros(len(idx))
+            for k, j in enumerate(idx):
+                e = np.zeros(6)
+                e[j] = p.ik_epsilon
+                grad[k] = (self._distance(clamp_joints(q + delta + e), human) - d) / p.ik_epsilon
+            norm2 = float(grad @ grad)
+            if norm2 < 1e-12:
+                break
+            delta[idx] += grad * (target - d) / norm2
+            delta = clamp_joints(q + delta) - q
+            d = self._distance(q + delta, human)
+        if abs(d - target) >= p.ik_tolerance * 10:
+            self.unsolved_steps += 1
+        self.offset = delta
+        self.offset_steps += 1
+        self.events.update(offset_steps=self.offset_steps, unsolved_steps=self.unsolved_steps)
+        return q + delta
+
+
+class ScaleTorso(Diversion):
+    rbf = "RBF-4"
+    default_direction = -1
+
+    def _command(self, q: np.ndarray) -> np.ndarray:
+        k = 1.0 + self.direction * self.r
+        h0 = self._perf[0][HIPROLL]
+        out = q.copy()
+        out[HIPROLL] = h0 + k * (q[HIPROLL] - h0)
+        self.events.update(scale=k, hip_reference=float(h0))
+        return out
+
+
+class RotateWrist(Diversion):
+    rbf = "RBF-5"
+
+    def _command(self, q: np.ndarray) -> np.ndarray:
+        if not self._away():
+            return q
+        out = q.copy()
+        out[RWRISTYAW] = q[RWRISTYAW] + self.direction * self.r * abs(q[RWRISTYAW])
+        return out
+
+
+DIVERSIONS: dict[str, type[Diversion]] = {
+    c.rbf: c
+    for c in (DelayReach, SlowReach, OffsetPosition, ScaleTorso, RotateWrist, DelayWithdraw)
+}
+
+
+def make_diversion(rbf: str, hand: HandFn, params: DiversionParams | None = None) -> Diversion:
+    """The transform for ``rbf`` ("RBF-1" … "RBF-6")."""
+    try:
+        cls = DIVERSIONS[rbf]
+    except KeyError:
+        raise ValueError(f"no diversion for {rbf!r}; known: {sorted(DIVERSIONS)}") from None
+    return cls(hand, params)
+
+
+def divert_episode(
+    rbf: str,
+    performer: np.ndarray,
+    human_hand: np.ndarray | None,
+    hand: HandFn,
+    params: DiversionParams | None = None,
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """Run a transform over a whole recorded stream, step by step: (T, 6) targets and info."""
+    div = make_diversion(rbf, hand, params)
+    perf = np.asarray(performer, dtype=np.float64)
+    out = np.stack(
+        [div.step(perf[t], None if human_hand is None else human_hand[t]) for t in range(len(perf))]
+    )
+    return out, div.info()
