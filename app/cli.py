@@ -82,6 +82,7 @@ def cmd_load_demo(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         summary = import_published(db, _safe_extract(archive, Path(tmp)), actor="demo")
     print(summary.lines()[-1])
+    _demo_admin(db)
     return 0
 
 
@@ -192,6 +193,42 @@ def cmd_run_job(args: argparse.Namespace) -> int:
     return 0 if job["status"] in ("done", "cancelled") else 1
 
 
+def cmd_create_user(args: argparse.Namespace) -> int:
+    import getpass
+
+    from app.web.auth import AuthError, create_user
+
+    if args.password_stdin:
+        password = sys.stdin.readline().rstrip("\n")
+    else:
+        password = getpass.getpass("password: ")
+        if getpass.getpass("again: ") != password:
+            raise UsageError("passwords differ")
+    try:
+        uid = create_user(_db(), args.username, password, args.role)
+    except AuthError as e:
+        raise UsageError(str(e)) from None
+    print(f"user {args.username} ({args.role}) created, id {uid}")
+    return 0
+
+
+def _demo_admin(db) -> None:
+    """A fresh demo database gets an admin with a random password, printed once."""
+    import secrets
+
+    from sqlalchemy import func, select
+
+    from app.storage.models import User
+    from app.web.auth import create_user
+
+    with db.read() as s:
+        if s.scalar(select(func.count(User.id))):
+            return
+    password = secrets.token_urlsafe(12)
+    create_user(db, "admin", password, "admin", actor="demo")
+    print(f"created user 'admin' with password {password} (log in at /login; change it)")
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -228,6 +265,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--format", default="published", choices=["published", "csv"])
     sp.add_argument("--out", required=True)
     sp.set_defaults(func=cmd_export)
+
+    sp = sub.add_parser("create-user", help="create an admin or experimenter account")
+    sp.add_argument("username")
+    sp.add_argument("--role", default="experimenter", choices=["admin", "experimenter"])
+    sp.add_argument("--password-stdin", action="store_true", help="read the password from stdin")
+    sp.set_defaults(func=cmd_create_user)
 
     sp = sub.add_parser("train-bc", help="train a behavioural-cloning policy (progress bar)")
     sp.add_argument("--study", required=True, help="HBF collection study id")

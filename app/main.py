@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
-from fastapi import FastAPI
+from urllib.parse import quote
+
+from fastapi import Depends, FastAPI, Request
+from fastapi.responses import RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from app.config import ROOT, Settings, get_settings
 from app.storage.db import Database
-from app.web import api, bc, errors, pages, results
+from app.web import account, admin, api, auth, bc, errors, pages, results, tablet
 
 
 def create_app(settings: Settings | None = None, db: Database | None = None) -> FastAPI:
@@ -19,11 +22,23 @@ def create_app(settings: Settings | None = None, db: Database | None = None) -> 
     )
     application.state.settings = settings
     application.state.db = db or Database(settings.database_url, settings.sqlite_busy_timeout_ms)
+    application.state.login_limiter = auth.LoginLimiter()
     errors.install(application)
-    application.include_router(api.router)
-    application.include_router(results.router)
-    application.include_router(bc.router)
-    application.include_router(pages.router)
+
+    @application.exception_handler(auth.LoginRequired)
+    async def _to_login(request: Request, _exc: auth.LoginRequired) -> RedirectResponse:
+        target = request.url.path + (f"?{request.url.query}" if request.url.query else "")
+        return RedirectResponse(f"/login?next={quote(target)}", status_code=303)
+
+    logged_in = [Depends(auth.require_user)]
+    application.include_router(account.router)
+    application.include_router(tablet.router)
+    application.include_router(tablet.experimenter, dependencies=logged_in)
+    application.include_router(admin.router)
+    application.include_router(api.router, dependencies=logged_in)
+    application.include_router(results.router, dependencies=logged_in)
+    application.include_router(bc.router, dependencies=logged_in)
+    application.include_router(pages.router, dependencies=logged_in)
     application.mount("/static", StaticFiles(directory=str(ROOT / "static")), name="static")
     return application
 

@@ -154,9 +154,36 @@ def imported_db(imported_sqlite_template, tmp_path):
     d.dispose()
 
 
+TEST_PASSWORD = "correct horse battery"
+
+
+def login(client, database, username: str = "tester", role: str = "experimenter") -> None:
+    """Log a TestClient in through the real login form (user created if missing)."""
+    import re
+
+    from sqlalchemy import select
+
+    from app.storage.models import User
+    from app.web.auth import create_user
+
+    with database.read() as s:
+        exists = s.scalar(select(User.id).where(User.username == username))
+    if exists is None:
+        create_user(database, username, TEST_PASSWORD, role, actor="test")
+    page = client.get("/login")
+    token = re.search(r'name="login_csrf" value="([^"]+)"', page.text).group(1)
+    r = client.post(
+        "/login",
+        data={"username": username, "password": TEST_PASSWORD, "login_csrf": token, "next": "/"},
+        follow_redirects=False,
+    )
+    assert r.status_code == 303, r.text
+    client.headers["X-CSRF-Token"] = client.cookies["csrf_token"]
+
+
 @pytest.fixture
-def client_for():
-    """Make a TestClient for a Database."""
+def client_for(tmp_path):
+    """Make a TestClient for a Database, logged in as an experimenter unless role=None."""
     from fastapi.testclient import TestClient
 
     from app.config import Settings
@@ -164,8 +191,11 @@ def client_for():
 
     clients = []
 
-    def make(database):
-        c = TestClient(create_app(Settings(env="test", database_url=database.url), database))
+    def make(database, role: str | None = "experimenter"):
+        settings = Settings(env="test", database_url=database.url, data_dir=tmp_path / "var")
+        c = TestClient(create_app(settings, database))
+        if role is not None:
+            login(c, database, username=f"test-{role}", role=role)
         clients.append(c)
         return c
 

@@ -90,16 +90,7 @@ def _wait(client, job_id, until, timeout=120):
 def test_background_job_runs_in_its_own_process_and_can_be_cancelled(
     imported_db, client_for, tmp_path, monkeypatch
 ):
-    from fastapi.testclient import TestClient
-
-    from app.config import Settings
-    from app.main import create_app
-
-    client = TestClient(
-        create_app(
-            Settings(env="test", database_url=imported_db.url, data_dir=tmp_path), imported_db
-        )
-    )
+    client = client_for(imported_db)
     sid = _hbf(imported_db)
     r = client.post(
         "/api/bc/jobs", json={"study_id": sid, "datasets": ["natural"], "seeds": [0], "epochs": 4}
@@ -127,7 +118,6 @@ def test_background_job_runs_in_its_own_process_and_can_be_cancelled(
         assert s.get(Job, long_id).pid is not None
     bad = client.post("/api/bc/jobs", json={"study_id": 999, "epochs": 2})
     assert bad.status_code == 422 and "study 999 not found" in bad.json()["detail"]
-    client.close()
 
 
 def test_cli_train_and_evaluate(imported_db, monkeypatch, tmp_path, capsys):

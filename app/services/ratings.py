@@ -49,7 +49,15 @@ def submit_rating(
     episode_id: int | None = None,
     item: str = "performance",
     actor: str = "tablet",
+    only_existing: bool = False,
+    close_open_rating: bool = False,
 ) -> RatingResult:
+    """Store one answer, once.
+
+    ``only_existing``: answer a retry of an already stored answer, refuse a new one (the
+    tablet's rating is no longer open). ``close_open_rating``: in the same transaction, close
+    the session's open rating so the tablet locks again.
+    """
     if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 5:
         raise RatingError(422, f"value: must be an integer from 1 to 5, got {value!r}")
     for attempt in range(2):
@@ -67,7 +75,12 @@ def submit_rating(
                             "different answer",
                         )
                     return RatingResult(_out(existing), created=False)
-                if s.get(StudySession, session_id) is None:
+                if only_existing:
+                    raise RatingError(
+                        409, "no rating is open for this episode: wait for the experimenter"
+                    )
+                sess = s.get(StudySession, session_id)
+                if sess is None:
                     raise RatingError(404, f"session {session_id} not found")
                 if episode_id is not None:
                     owner = s.scalar(
@@ -91,6 +104,8 @@ def submit_rating(
                 )
                 s.add(r)
                 s.flush()
+                if close_open_rating:
+                    sess.state = {**(sess.state or {}), "open_rating": None}
                 audit.record(
                     s, actor, "rating", f"session:{session_id}", {"rating_id": r.id, "item": item}
                 )
@@ -101,6 +116,16 @@ def submit_rating(
             if attempt == 1:
                 raise
     raise AssertionError("unreachable")
+
+
+def episode_session(db: Database, episode_id: int) -> int | None:
+    with db.read() as s:
+        return s.scalar(
+            select(Section.session_id)
+            .join(Trial, Trial.section_id == Section.id)
+            .join(Episode, Episode.trial_id == Trial.id)
+            .where(Episode.id == episode_id)
+        )
 
 
 def list_ratings(db: Database, session_id: int) -> list[dict]:

@@ -86,6 +86,11 @@ class StudySession(Base):
     started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     ended_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    # Position of the participant in the study's counterbalancing table (re-derives orders).
+    participant_index: Mapped[int | None] = mapped_column(Integer)
+    # Runner facts that are not rows elsewhere: breaks taken, the rating currently open on
+    # the tablet, why the session ended early.
+    state: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     study: Mapped[Study] = relationship(back_populates="sessions")
     participant: Mapped[Participant] = relationship()
     sections: Mapped[list[Section]] = relationship(
@@ -250,3 +255,30 @@ class BCModel(Base):
     train_seconds: Mapped[float] = mapped_column(Float, default=0.0)
     code_version: Mapped[str] = mapped_column(String(64), default="unknown")
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+ROLES = ("admin", "experimenter")
+
+
+class User(Base):
+    __tablename__ = "user_account"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    username: Mapped[str] = mapped_column(String(80), unique=True)
+    password_hash: Mapped[str] = mapped_column(String(200))
+    role: Mapped[str] = mapped_column(String(20))
+    disabled: Mapped[bool] = mapped_column(Boolean, default=False)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    __table_args__ = (CheckConstraint(f"role IN {ROLES}", name="ck_user_role"),)
+
+
+class TabletToken(Base):
+    """Pairs a participant's tablet with one session: ratings in, nothing out. Only the
+    token's sha256 is stored, so a database dump does not hand out working links."""
+
+    __tablename__ = "tablet_token"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    token_sha256: Mapped[str] = mapped_column(String(64), unique=True)
+    session_id: Mapped[int] = mapped_column(ForeignKey("session.id", ondelete="CASCADE"))
+    created_by: Mapped[str] = mapped_column(String(80))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))

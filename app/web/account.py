@@ -1,0 +1,86 @@
+"""Login and logout pages."""
+
+from __future__ import annotations
+
+import secrets
+from urllib.parse import urlsplit
+
+from fastapi import APIRouter, Depends, Form, HTTPException, Request
+from fastapi.responses import HTMLResponse, RedirectResponse
+
+from app.storage import audit
+from app.web import auth
+from app.web.pages import templates
+
+router = APIRouter(include_in_schema=False)
+LOGIN_CSRF = "login_csrf"
+
+
+def _safe_next(target: str | None) -> str:
+    # Only same-site paths: never redirect to another host after login.
+    if (
+        not target
+        or not target.startswith("/")
+        or target.startswith("//")
+        or urlsplit(target).netloc
+    ):
+        return "/"
+    return target
+
+
+@router.get("/login", response_class=HTMLResponse)
+def login_form(request: Request, next: str = "/") -> HTMLResponse:
+    token = secrets.token_urlsafe(16)
+    resp = templates.TemplateResponse(
+        request, "login.html", {"next": _safe_next(next), "login_csrf": token, "error": None}
+    )
+    resp.set_cookie(LOGIN_CSRF, token, httponly=True, samesite="strict", max_age=3600)
+    return resp
+
+
+@router.post("/login")
+def login(
+    request: Request,
+    username: str = Form(...),
+    password: str = Form(...),
+    login_csrf: str = Form(""),
+    next: str = Form("/"),
+):
+    cookie = request.cookies.get(LOGIN_CSRF, "")
+    if not cookie or not secrets.compare_digest(cookie, login_csrf):
+        raise HTTPException(403, "CSRF token missing or wrong: reload the login page")
+    limiter: auth.LoginLimiter = request.app.state.login_limiter
+    key = f"{request.client.host if request.client else '?'}|{username.lower()}"
+    if limiter.blocked(key):
+        raise HTTPException(429, "too many failed logins: wait 15 minutes")
+    db = request.app.state.db
+    user = auth.authenticate(db, username, password)
+    if user is None:
+        limiter.failed(key)
+        with db.write() as s:
+            audit.record(s, username[:80] or "?", "login_failed", None)
+        token = secrets.token_urlsafe(16)
+        resp = templates.TemplateResponse(
+            request,
+            "login.html",
+            {"next": _safe_next(next), "login_csrf": token, "error": "wrong username or password"},
+            status_code=401,
+        )
+        resp.set_cookie(LOGIN_CSRF, token, httponly=True, samesite="strict", max_age=3600)
+        return resp
+    limiter.reset(key)
+    value, csrf = auth.session_cookie(request.app.state.settings.secret_key, user)
+    resp = RedirectResponse(_safe_next(next), status_code=303)
+    auth.set_login_cookies(resp, request, value, csrf)
+    resp.delete_cookie(LOGIN_CSRF)
+    with db.write() as s:
+        audit.record(s, user.username, "login", f"user:{user.id}")
+    return resp
+
+
+@router.post("/logout")
+def logout(request: Request, user: auth.CurrentUser = Depends(auth.require_user)):
+    resp = RedirectResponse("/login", status_code=303)
+    resp.delete_cookie(auth.COOKIE)
+    resp.delete_cookie(auth.CSRF_COOKIE)
+    return resp

@@ -1,0 +1,176 @@
+"""The participant's tablet: paired by a token link, never logged in.
+
+The token allows exactly two things for its own session: asking whether a rating is open
+(and its question), and submitting that rating. Nothing about trajectories, other sessions or
+other participants can be read with it.
+"""
+
+from __future__ import annotations
+
+import io
+from typing import Annotated
+
+import segno
+from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi.responses import HTMLResponse, JSONResponse
+from pydantic import BaseModel, Field
+
+from app.services.ratings import LIKERT_ANCHORS, RatingError, submit_rating
+from app.storage import audit
+from app.storage.models import StudySession
+from app.web import auth
+from app.web.deps import get_db
+from app.web.errors import ErrorOut
+from app.web.pages import templates
+
+router = APIRouter(tags=["tablet"])
+experimenter = APIRouter(tags=["api"])
+
+QUESTION = "How well did the robot perform the fist bump?"
+
+
+class TabletState(BaseModel):
+    open: bool
+    episode_id: int | None = None
+    item: str | None = None
+    question: str | None = None
+    anchors: dict[int, str] = Field(default_factory=dict)
+
+
+LikertValue = Annotated[int, Field(strict=True, ge=1, le=5)]
+
+
+class TabletRating(BaseModel):
+    value: LikertValue
+    client_request_id: str = Field(min_length=8, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
+    episode_id: int
+
+
+def _open_rating(db, session_id: int) -> dict | None:
+    with db.read() as s:
+        sess = s.get(StudySession, session_id)
+        return (sess.state or {}).get("open_rating") if sess else None
+
+
+def tablet_token_session(request: Request, token: str) -> int:
+    return auth.tablet_session(get_db(request), token)
+
+
+@router.get("/t/{token}", response_class=HTMLResponse, include_in_schema=False)
+def tablet_page(request: Request, token: str) -> HTMLResponse:
+    tablet_token_session(request, token)
+    return templates.TemplateResponse(
+        request, "tablet.html", {"token": token, "anchors": LIKERT_ANCHORS, "question": QUESTION}
+    )
+
+
+@router.get(
+    "/api/tablet/{token}/state", response_model=TabletState, responses={404: {"model": ErrorOut}}
+)
+def tablet_state(request: Request, token: str) -> dict:
+    sid = tablet_token_session(request, token)
+    open_ = _open_rating(get_db(request), sid)
+    if not open_:
+        return {"open": False}
+    return {
+        "open": True,
+        "episode_id": open_["episode_id"],
+        "item": open_.get("item", "performance"),
+        "question": QUESTION,
+        "anchors": LIKERT_ANCHORS,
+    }
+
+
+@router.post(
+    "/api/tablet/{token}/ratings",
+    status_code=201,
+    responses={
+        200: {"description": "this answer was already stored (retry)"},
+        404: {"model": ErrorOut},
+        409: {"model": ErrorOut, "description": "no rating open for this episode"},
+    },
+)
+def tablet_rate(request: Request, token: str, body: TabletRating):
+    db = get_db(request)
+    sid = tablet_token_session(request, token)
+    open_ = _open_rating(db, sid)
+    item = (open_ or {}).get("item", "performance")
+    try:
+        if not open_ or open_["episode_id"] != body.episode_id:
+            # A retry of an answer stored before the rating closed is still answered.
+            res = submit_rating(
+                db,
+                sid,
+                body.value,
+                body.client_request_id,
+                body.episode_id,
+                item,
+                actor="tablet",
+                only_existing=True,
+            )
+        else:
+            res = submit_rating(
+                db,
+                sid,
+                body.value,
+                body.client_request_id,
+                body.episode_id,
+                item,
+                actor="tablet",
+                close_open_rating=True,
+            )
+    except RatingError as e:
+        raise HTTPException(e.status, e.detail) from None
+    return JSONResponse(res.rating, status_code=201 if res.created else 200)
+
+
+# -- experimenter side --------------------------------------------------------------------------
+
+
+class OpenRating(BaseModel):
+    episode_id: int
+    item: str = Field("performance", min_length=1, max_length=80)
+
+
+def _qr_svg(url: str) -> str:
+    buf = io.BytesIO()
+    segno.make(url, error="m").save(buf, kind="svg", scale=5, xmldecl=False, svgns=True)
+    return buf.getvalue().decode()
+
+
+@experimenter.post("/api/sessions/{session_id}/tablet", status_code=201)
+def pair_tablet(request: Request, session_id: int, user=Depends(auth.require_user)) -> dict:
+    db = get_db(request)
+    with db.read() as s:
+        if s.get(StudySession, session_id) is None:
+            raise HTTPException(404, f"session {session_id} not found")
+    auth.revoke_tablet_tokens(db, session_id, user.username)
+    token = auth.issue_tablet_token(db, session_id, user.username)
+    url = str(request.base_url).rstrip("/") + f"/t/{token}"
+    return {"url": url, "token": token, "qr_svg": _qr_svg(url)}
+
+
+@experimenter.delete("/api/sessions/{session_id}/tablet")
+def unpair_tablet(request: Request, session_id: int, user=Depends(auth.require_user)) -> dict:
+    return {"revoked": auth.revoke_tablet_tokens(get_db(request), session_id, user.username)}
+
+
+@experimenter.post("/api/sessions/{session_id}/open-rating")
+def open_rating(
+    request: Request, session_id: int, body: OpenRating, user=Depends(auth.require_user)
+) -> dict:
+    from app.services.ratings import episode_session
+
+    db = get_db(request)
+    owner = episode_session(db, body.episode_id)
+    if owner is None:
+        raise HTTPException(404, f"episode {body.episode_id} not found")
+    if owner != session_id:
+        raise HTTPException(
+            422, f"episode {body.episode_id} does not belong to session {session_id}"
+        )
+    with db.write() as s:
+        sess = s.get(StudySession, session_id)
+        sess.state = {**(sess.state or {}), "open_rating": body.model_dump()}
+        audit.record(s, user.username, "rating_opened", f"session:{session_id}", body.model_dump())
+    return {"open_rating": body.model_dump()}
