@@ -266,6 +266,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--out", required=True)
     sp.set_defaults(func=cmd_export)
 
+    sp = sub.add_parser(
+        "controller",
+        help="run the robot controller process (see `python -m app controller -- --help`)",
+    )
+    sp.add_argument("options", nargs="*", help="--host, --port, --robot sim|naoqi, --pose ...")
+
     sp = sub.add_parser("create-user", help="create an admin or experimenter account")
     sp.add_argument("username")
     sp.add_argument("--role", default="experimenter", choices=["admin", "experimenter"])
@@ -308,6 +314,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["controller"]:
+        # The controller process parses its own options (python -m app controller --help).
+        from app.controller.service import main as controller_main
+
+        return controller_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

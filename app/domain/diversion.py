@@ -63,7 +63,7 @@ from __future__ import annotations
 import abc
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -88,7 +88,14 @@ class DiversionParams:
     direction: int | None = None
     features: FistBumpParams = field(default_factory=FistBumpParams)
     # RBF-1/RBF-6: release the hold after this many steps without a human onset.
-    max_pending_steps: int = 20
+    max_pending_steps: int = 3
+    # RBF-1: the human reach is looked for online with this away threshold (m) instead of the
+    # segmentation's: the onset is still found by walking back over moving steps, but as soon as
+    # the hand has left rest by this much rather than by the full away threshold.
+    human_onset_distance: float = 0.03
+    # RBF-1: the performer's reach is triggered once its hand is this far (m) from home and
+    # moving; small wizard adjustments near home do not trigger it.
+    robot_onset_distance: float = 0.05
     # RBF-3: joints offset to move the fist (indices in the action order) and the solver.
     offset_joints: tuple[int, ...] = (0, 3)
     ik_iterations: int = 12
@@ -96,7 +103,7 @@ class DiversionParams:
     ik_epsilon: float = 1e-5  # rad, finite-difference step
 
     def __post_init__(self) -> None:
-        if not (0.0 < self.r_div):
+        if not (self.r_div > 0.0):
             raise ValueError("r_div must be > 0")
         if self.direction not in (None, -1, 1):
             raise ValueError("direction must be -1, +1 or None")
@@ -109,6 +116,8 @@ class DiversionParams:
             "direction": self.direction,
             "features": self.features.to_dict(),
             "max_pending_steps": self.max_pending_steps,
+            "human_onset_distance": self.human_onset_distance,
+            "robot_onset_distance": self.robot_onset_distance,
             "offset_joints": list(self.offset_joints),
             "ik_iterations": self.ik_iterations,
             "ik_tolerance": self.ik_tolerance,
@@ -172,10 +181,13 @@ class Diversion(abc.ABC):
     def _robot_seg(self):
         return segment(np.asarray(self._hand), self.params.features.robot)
 
-    def _human_seg(self):
+    def _human_seg(self, away_threshold: float | None = None):
         if len(self._human) < 2:
             return None
-        return segment(np.asarray(self._human), self.params.features.human)
+        params = self.params.features.human
+        if away_threshold is not None:
+            params = replace(params, away_threshold=away_threshold)
+        return segment(np.asarray(self._human), params)
 
     def _moved(self) -> bool:
         """The performer hand moved at least still_speed since the previous step."""
@@ -227,6 +239,9 @@ class _HoldThenDelay(Diversion):
             if human is not None:
                 phi = self.robot_event - human
                 wanted = int(math.floor(self.r * abs(phi) + 0.5))
+                # Steps the puppet already moved after the event (up to the trigger) count as
+                # delay: its onset is placed where it resumes moving after the hold.
+                wanted = max(0, wanted - (self.trigger - 1 - self.robot_event))
                 self.delay = max(wanted, held)
                 self.events.update(
                     phi_nor_estimate_steps=phi, delay_wanted_steps=wanted,
@@ -244,10 +259,11 @@ class DelayReach(_HoldThenDelay):
     rbf = "RBF-1"
 
     def _detect_trigger(self) -> int | None:
-        return self._onset_walked_back() if self._moved() else None
+        far = np.linalg.norm(self._hand[-1] - self._hand[0]) >= self.params.robot_onset_distance
+        return self._onset_walked_back() if far and self._moved() else None
 
     def _human_event(self) -> int | None:
-        seg = self._human_seg()
+        seg = self._human_seg(self.params.human_onset_distance)
         return None if seg is None else seg.reach_start
 
 

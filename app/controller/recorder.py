@@ -1,0 +1,165 @@
+"""Recording an episode while it runs, so that a crash loses at most the last second.
+
+The Episode row is created at the start with ``incomplete=True``. Steps go into a queue that a
+writer thread flushes in one transaction at least every ``flush_interval_s`` (0.5 s by default):
+the control loop never waits for the database, and a controller killed at any moment has every
+step up to at most ``flush_interval_s`` plus one write before the kill on disk. Each flush also
+updates ``n_steps``. Rows are unique per (episode, t) in the schema, so a step can never be
+stored twice.
+
+At the normal end the episode is completed: ``incomplete=False``, ``n_steps`` and
+``content_hash`` (``app.domain.study.episode_hash`` over the recorded step arrays, read back from
+the database so the hash is of what was stored). An episode that ends otherwise (e-stop, stop
+request, error) is flushed and kept incomplete with a flag saying why. Incomplete episodes are
+never deleted: ``leftover_incomplete`` lists those a previous controller run left behind, and they
+stay marked incomplete with their flushed steps.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from typing import Any
+
+from sqlalchemy import func, insert, select
+
+from app.domain.study import episode_hash
+from app.storage.db import Database
+from app.storage.models import STEP_ARRAYS, Episode, Section, Step, StudySession, Trial
+from app.storage.repo import episode_arrays
+
+CONTROLLER_SOURCE = "controller"
+
+
+class RecorderError(RuntimeError):
+    pass
+
+
+def leftover_incomplete(db: Database) -> list[int]:
+    """Ids of incomplete episodes this controller recorded earlier (kept, never deleted)."""
+    with db.read() as s:
+        return list(
+            s.scalars(
+                select(Episode.id)
+                .where(Episode.incomplete.is_(True), Episode.source.like(f"{CONTROLLER_SOURCE}%"))
+                .order_by(Episode.id)
+            )
+        )
+
+
+class EpisodeRecorder:
+    def __init__(
+        self,
+        db: Database,
+        trial_id: int,
+        step_period: float,
+        flags: list[str] | None = None,
+        flush_interval_s: float = 0.5,
+        source: str = CONTROLLER_SOURCE,
+    ) -> None:
+        if flush_interval_s <= 0:
+            raise ValueError("flush_interval_s must be > 0")
+        self.db = db
+        self.trial_id = trial_id
+        self.step_period = step_period
+        self.flags = list(flags or [])
+        self.flush_interval_s = flush_interval_s
+        self.source = source
+        self.episode_id: int | None = None
+        self._queue: queue.Queue[dict[str, Any] | None] = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+        self.flushes = 0
+        self.stored = 0
+
+    def start(self) -> int:
+        with self.db.write() as s:
+            trial = s.get(Trial, self.trial_id)
+            if trial is None:
+                raise RecorderError(f"trial {self.trial_id} not found (create it first)")
+            study_id = s.scalar(
+                select(StudySession.study_id)
+                .join(Section, Section.session_id == StudySession.id)
+                .where(Section.id == trial.section_id)
+            )
+            ep = Episode(
+                trial_id=self.trial_id, study_id=study_id, n_steps=0,
+                step_period=self.step_period, incomplete=True, flags=self.flags,
+                source=self.source,
+            )  # fmt: skip
+            s.add(ep)
+            s.flush()
+            self.episode_id = ep.id
+        self._thread = threading.Thread(target=self._writer, name="recorder", daemon=True)
+        self._thread.start()
+        return self.episode_id
+
+    def add(self, row: dict[str, Any]) -> None:
+        """Queue one step (a dict with t, timestamp, the step arrays and timings)."""
+        if self._error is not None:
+            raise RecorderError(f"recording failed: {self._error}") from self._error
+        self._queue.put(row)
+
+    __call__ = add
+
+    def _writer(self) -> None:
+        pending: list[dict[str, Any]] = []
+        last = time.monotonic()
+        done = False
+        while not done:
+            timeout = max(0.0, self.flush_interval_s - (time.monotonic() - last))
+            try:
+                item = self._queue.get(timeout=timeout)
+                if item is None:
+                    done = True
+                else:
+                    pending.append(item)
+            except queue.Empty:
+                pass
+            if pending and (done or time.monotonic() - last >= self.flush_interval_s):
+                try:
+                    self._flush(pending)
+                except BaseException as exc:  # surfaced to the loop through add()/finish()
+                    self._error = exc
+                    return
+                pending = []
+            if time.monotonic() - last >= self.flush_interval_s:
+                last = time.monotonic()
+
+    def _flush(self, rows: list[dict[str, Any]]) -> None:
+        with self.db.write() as s:
+            s.execute(insert(Step), [{"episode_id": self.episode_id, **r} for r in rows])
+            n = s.scalar(select(func.count()).where(Step.episode_id == self.episode_id))
+            s.get(Episode, self.episode_id).n_steps = int(n or 0)
+        self.flushes += 1
+        self.stored += len(rows)
+
+    def _drain(self) -> None:
+        if self._thread is None:
+            return
+        self._queue.put(None)
+        self._thread.join()
+        self._thread = None
+        if self._error is not None:
+            raise RecorderError(f"recording failed: {self._error}") from self._error
+
+    def complete(self) -> str:
+        """Flush, then mark the episode complete with its step count and content hash."""
+        self._drain()
+        with self.db.write() as s:
+            arrays = episode_arrays(s, self.episode_id)
+            digest = episode_hash({k: arrays[k] for k in STEP_ARRAYS})
+            ep = s.get(Episode, self.episode_id)
+            ep.n_steps = len(arrays["t"])
+            ep.content_hash = digest
+            ep.incomplete = False
+        return digest
+
+    def abort(self, reason: str) -> None:
+        """Flush and keep the episode incomplete, flagged with ``reason``."""
+        self._drain()
+        with self.db.write() as s:
+            ep = s.get(Episode, self.episode_id)
+            ep.flags = [*(ep.flags or []), reason]
+            ep.incomplete = True

@@ -1,0 +1,354 @@
+"""The controller process: the control loop in its own process, with a small HTTP API.
+
+Run with ``python -m app controller`` (``main``). It owns the robots and the pose source, runs one
+episode at a time in a loop thread and records every step into the study database
+(``app.config.get_settings().database_url``) while the episode runs (``recorder``).
+
+API:
+
+* ``POST /episodes`` {trial_id, mode, study_id?, r_div?, steps?, step_period?,
+  replay_episode_id?} starts recording an episode for an existing Trial and returns its id.
+  ``replay_episode_id`` replays that stored episode's poses (pose source ``replay``) and, with the
+  simulated robot, moves the simulated performer along its recorded joints. ``r_div`` defaults to
+  the study's configured value.
+* ``POST /stop`` ends the running episode early (kept, incomplete, flagged "stopped").
+* ``POST /estop`` / ``POST /estop/release``: the emergency stop (see ``loop``).
+* ``GET /state``: mode, step, episode id, pose ok, joints, loop timing p50/p99, late steps, health.
+* ``GET /live``: Server-Sent Events, one ``data:`` JSON message per ``live_period_s`` (20 Hz by
+  default, at least the 10 Hz a live view needs) with the state and the pose skeleton (wrist and
+  elbow). SSE rather than a WebSocket: it needs no extra server package and the view only listens.
+* ``GET /``: a minimal live view with the e-stop button.
+
+Episodes left incomplete by an earlier run (a crash, a kill) are listed in ``/state`` as
+``leftover_incomplete`` and stay as they are.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import threading
+import traceback
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.responses import HTMLResponse, StreamingResponse
+from pydantic import BaseModel, Field
+
+from app.controller.loop import (
+    ControlLoop,
+    LoopConfig,
+    PerformerInput,
+    PoseInput,
+    ReplayPoseInput,
+    ReplayWizard,
+    RobotPerformer,
+    VideoPoseInput,
+)
+from app.controller.modes import make_mode, validate_mode
+from app.controller.recorder import EpisodeRecorder, leftover_incomplete
+from app.controller.robot import Clock, MonotonicClock, Robot
+from app.storage.db import Database
+from app.storage.models import Study
+from app.storage.repo import episode_arrays
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+class EpisodeRequest(BaseModel):
+    trial_id: int
+    mode: str
+    study_id: int | None = None
+    r_div: float | None = Field(None, gt=0)
+    steps: int = Field(60, ge=1, le=10000)
+    step_period: float = Field(0.05, gt=0, le=10)
+    replay_episode_id: int | None = None
+
+
+class Controller:
+    """Robots, pose source and the loop thread; one episode at a time."""
+
+    def __init__(
+        self,
+        db: Database,
+        robot: str = "sim",
+        robot_url: str | None = None,
+        performer_url: str | None = None,
+        pose: str = "replay",
+        video: str | None = None,
+        camera: int = 0,
+        clock: Clock | None = None,
+        watchdog_s: float = 0.5,
+        live_period_s: float = 0.05,
+    ) -> None:
+        self.db = db
+        self.clock = clock or MonotonicClock()
+        self.robot_kind, self.pose_kind = robot, pose
+        self.video, self.camera = video, camera
+        self.watchdog_s = watchdog_s
+        self.live_period_s = live_period_s
+        self.puppet, self.performer_robot = self._robots(robot, robot_url, performer_url)
+        self.puppet.connect()
+        if self.performer_robot is not None:
+            self.performer_robot.connect()
+            self.performer_robot.set_stiffness(0.0)
+        self._live_pose: PoseInput | None = None
+        if pose in ("camera", "video"):
+            self._live_pose = VideoPoseInput(camera if pose == "camera" else str(video))
+        self.loop = ControlLoop(self.puppet, None, None, self.clock, LoopConfig())
+        self.leftover = leftover_incomplete(db)
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self.last_error: str | None = None
+        self.last_episode: dict[str, Any] | None = None
+        self.loop.go_home()
+
+    def _robots(
+        self, kind: str, url: str | None, performer_url: str | None
+    ) -> tuple[Robot, Robot | None]:
+        if kind == "sim":
+            from app.controller.sim_pepper import SimulatedPepper
+
+            return SimulatedPepper(clock=self.clock), SimulatedPepper(clock=self.clock)
+        if kind == "naoqi":
+            from app.controller.naoqi_pepper import NaoqiPepper
+
+            if not url:
+                raise ValueError("--robot naoqi needs --robot-url tcp://IP:9559")
+            performer = NaoqiPepper(performer_url) if performer_url else None
+            return NaoqiPepper(url), performer
+        raise ValueError(f"unknown robot kind {kind!r} (sim or naoqi)")
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def start_episode(self, req: EpisodeRequest) -> int:
+        try:
+            validate_mode(req.mode)
+        except ValueError as exc:
+            raise HTTPException(422, str(exc)) from None
+        with self._lock:
+            if self.running:
+                raise HTTPException(409, "an episode is running")
+            if self.loop.estopped:
+                raise HTTPException(409, "emergency stop engaged: release it first")
+            r_div = req.r_div
+            if r_div is None and req.study_id is not None:
+                with self.db.read() as s:
+                    study = s.get(Study, req.study_id)
+                    if study is None:
+                        raise HTTPException(404, f"study {req.study_id} not found")
+                    r_div = float((study.config or {}).get("r_div", 0.5))
+            pose, performer = self._inputs(req)
+            mode = make_mode(req.mode, r_div or 0.5, self._load_policy)
+            self.loop.pose, self.loop.performer = pose, performer
+            self.loop.config = LoopConfig(
+                steps=req.steps, step_period=req.step_period, watchdog_s=self.watchdog_s
+            )
+            recorder = EpisodeRecorder(
+                self.db, req.trial_id, req.step_period, flags=[f"mode:{req.mode}"]
+            )
+            try:
+                episode_id = recorder.start()
+            except Exception as exc:
+                raise HTTPException(404, str(exc)) from None
+            self._thread = threading.Thread(
+                target=self._run, args=(mode, recorder, episode_id), daemon=True, name="loop"
+            )
+            self._thread.start()
+            return episode_id
+
+    def _inputs(self, req: EpisodeRequest) -> tuple[PoseInput | None, PerformerInput | None]:
+        arrays: dict[str, Any] | None = None
+        if req.replay_episode_id is not None:
+            with self.db.read() as s:
+                arrays = episode_arrays(s, req.replay_episode_id)
+            if arrays["t"].size == 0:
+                raise HTTPException(404, f"episode {req.replay_episode_id} has no steps")
+        pose: PoseInput | None = self._live_pose
+        if self.pose_kind == "replay":
+            if arrays is None or arrays["observation"] is None:
+                raise HTTPException(422, "pose source 'replay' needs replay_episode_id")
+            pose = ReplayPoseInput(arrays["observation"], req.step_period)
+        performer: PerformerInput | None = None
+        if self.robot_kind == "sim":
+            if arrays is not None and arrays["joints"] is not None:
+                # Published episodes store the performer's joints as "joints"; controller
+                # episodes store them as "performer_joints".
+                joints = arrays.get("performer_joints")
+                joints = arrays["joints"] if joints is None else joints
+                performer = ReplayWizard(self.performer_robot, joints, req.step_period)
+        elif self.performer_robot is not None:
+            performer = RobotPerformer(self.performer_robot)
+        return pose, performer
+
+    def _load_policy(self, model_id: int):
+        from app.services.bc_jobs import load_model
+
+        return load_model(self.db, model_id)
+
+    def _run(self, mode, recorder: EpisodeRecorder, episode_id: int) -> None:
+        try:
+            result = self.loop.run_episode(mode, recorder, episode_id=episode_id)
+            if result.estopped:
+                recorder.abort("estopped")
+            elif result.steps < self.loop.config.steps:
+                recorder.abort("stopped")
+            else:
+                recorder.complete()
+            self.last_episode = {
+                "episode_id": episode_id, "steps": result.steps, "late_steps": result.late_steps,
+                "estopped": result.estopped, "watchdog_steps": result.watchdog_steps,
+                "no_pose_steps": result.no_pose_steps, "timing": result.timing_summary(),
+            }  # fmt: skip
+        except Exception:
+            self.last_error = traceback.format_exc(limit=5)
+            try:
+                recorder.abort("error")
+            except Exception:
+                self.last_error += "\n(abort failed too)"
+        finally:
+            if not self.loop.estopped:
+                self.loop.go_home()
+
+    def stop(self) -> None:
+        self.loop.request_stop()
+
+    def estop(self) -> None:
+        self.loop.estop()
+        if not self.running:
+            # No loop step will come: halt from here (the loop thread is not using the robot).
+            with self._lock:
+                self.loop.halt()
+
+    def release(self) -> None:
+        self.loop.release_estop()
+        if not self.running:
+            self.loop.go_home()
+
+    def state(self) -> dict[str, Any]:
+        s = self.loop.snapshot()
+        obs = s.get("observation")
+        s.update(
+            running=self.running,
+            robot=self.robot_kind,
+            pose_source=self.pose_kind,
+            skeleton=None if obs is None else {"wrist": obs[:3], "elbow": obs[3:]},
+            leftover_incomplete=self.leftover,
+            last_episode=self.last_episode,
+            health="error" if self.last_error else ("estop" if s.get("estop") else "ok"),
+            last_error=self.last_error,
+        )
+        if not self.running:
+            # The loop thread is not using the robot: report the pose measured now.
+            with self._lock:
+                s["joints"] = self.puppet.observe().joints.tolist()
+        return s
+
+    def close(self) -> None:
+        self.loop.request_stop()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        if self._live_pose is not None:
+            self._live_pose.close()
+        self.puppet.disconnect()
+        if self.performer_robot is not None:
+            self.performer_robot.disconnect()
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    raise TypeError(type(obj).__name__)
+
+
+def create_app(controller: Controller) -> FastAPI:
+    app = FastAPI(title="pofw controller")
+    app.state.controller = controller
+
+    @app.post("/episodes")
+    def post_episode(req: EpisodeRequest) -> dict[str, Any]:
+        return {"episode_id": controller.start_episode(req)}
+
+    @app.post("/stop")
+    def post_stop() -> dict[str, Any]:
+        controller.stop()
+        return {"ok": True}
+
+    @app.post("/estop")
+    def post_estop() -> dict[str, Any]:
+        controller.estop()
+        return {"ok": True, "estop": True}
+
+    @app.post("/estop/release")
+    def post_release() -> dict[str, Any]:
+        controller.release()
+        return {"ok": True, "estop": False}
+
+    @app.get("/state")
+    def get_state() -> Any:
+        return json.loads(json.dumps(controller.state(), default=_jsonable))
+
+    @app.get("/live")
+    async def live(request: Request, limit: int | None = None) -> StreamingResponse:
+        async def events():
+            sent = 0
+            while limit is None or sent < limit:
+                if await request.is_disconnected():
+                    return
+                payload = json.dumps(controller.state(), default=_jsonable)
+                yield f"data: {payload}\n\n"
+                sent += 1
+                await asyncio.sleep(controller.live_period_s)
+
+        return StreamingResponse(events(), media_type="text/event-stream")
+
+    @app.get("/", response_class=HTMLResponse)
+    def page() -> str:
+        html = (ROOT / "templates" / "controller.html").read_text()
+        js = (ROOT / "static" / "controller.js").read_text()
+        return html.replace("/*CONTROLLER_JS*/", js)
+
+    return app
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m app controller``: serve the controller API on its own port."""
+    import uvicorn
+
+    from app.config import get_settings
+
+    p = argparse.ArgumentParser(prog="python -m app controller", description=__doc__.split("\n")[0])
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8001)
+    p.add_argument("--robot", choices=("sim", "naoqi"), default="sim")
+    p.add_argument("--robot-url", default=None, help="puppet Pepper, tcp://IP:9559")
+    p.add_argument("--performer-url", default=None, help="performer Pepper (naoqi), tcp://IP:9559")
+    p.add_argument("--pose", choices=("replay", "camera", "video"), default="replay")
+    p.add_argument("--video", default=None, help="video file for --pose video")
+    p.add_argument("--camera", type=int, default=0)
+    p.add_argument("--watchdog", type=float, default=0.5, help="seconds without input before hold")
+    args = p.parse_args(argv)
+    if args.pose == "video" and not args.video:
+        p.error("--pose video needs --video PATH")
+    db = Database(get_settings().database_url)
+    controller = Controller(
+        db, args.robot, args.robot_url, args.performer_url, args.pose, args.video, args.camera,
+        watchdog_s=args.watchdog,
+    )  # fmt: skip
+    try:
+        uvicorn.run(create_app(controller), host=args.host, port=args.port, log_level="warning")
+    finally:
+        controller.close()
+        db.dispose()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
