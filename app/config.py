@@ -35,6 +35,9 @@ class Settings(BaseSettings):
         30000, description="how long a SQLite writer waits for the single write lock"
     )
     page_size_max: int = Field(500, description="largest page size the list APIs accept")
+    controller_url: str = Field(
+        "http://127.0.0.1:8001", description="the controller process the session runner drives"
+    )
 
     @model_validator(mode="after")
     def _refuse_dev_defaults(self) -> Settings:

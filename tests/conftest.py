@@ -34,11 +34,14 @@ def published(published_dir):
 # ---------------------------------------------------------------------------------------------
 # Databases: a real SQLite file per test, and a real PostgreSQL server started for the session.
 
+import contextlib  # noqa: E402
 import secrets  # noqa: E402
 import shutil  # noqa: E402
 import socket  # noqa: E402
 import subprocess  # noqa: E402
+import sys  # noqa: E402
 import tempfile  # noqa: E402
+import time  # noqa: E402
 
 PG_BIN = Path("/usr/lib/postgresql/15/bin")
 
@@ -202,3 +205,36 @@ def client_for(tmp_path):
     yield make
     for c in clients:
         c.close()
+
+
+@contextlib.contextmanager
+def start_controller(database_url: str, *options: str):
+    """The controller process (simulated robots, replayed poses) on a free loopback port."""
+    import httpx
+
+    port = _free_port()
+    env = {**os.environ, "APP_DATABASE_URL": database_url, "APP_ENV": "test"}
+    code = "import sys; from app.controller.service import main; sys.exit(main(sys.argv[1:]))"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code, "--port", str(port), "--robot", "sim", "--pose", "replay", *options],
+        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 30
+    while True:
+        try:
+            httpx.get(base + "/state", timeout=1)
+            break
+        except httpx.TransportError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                proc.kill()
+                raise RuntimeError(proc.stdout.read()) from None
+            time.sleep(0.1)
+    try:
+        yield base
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()

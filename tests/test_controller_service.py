@@ -5,9 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import socket
-import subprocess
-import sys
 import time
 
 import httpx
@@ -16,42 +13,15 @@ from sqlalchemy import func, select
 
 from app.storage.models import Episode, Section, Step, Trial
 from app.storage.repo import list_episodes
+from tests.conftest import start_controller
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
 def controller(imported_db):
-    port = _free_port()
-    env = {**os.environ, "APP_DATABASE_URL": imported_db.url, "APP_ENV": "test"}
-    code = "import sys; from app.controller.service import main; sys.exit(main(sys.argv[1:]))"
-    proc = subprocess.Popen(
-        [sys.executable, "-c", code, "--port", str(port), "--robot", "sim", "--pose", "replay"],
-        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 30
-    while True:
-        try:
-            httpx.get(base + "/state", timeout=1)
-            break
-        except httpx.TransportError:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                proc.kill()
-                raise RuntimeError(proc.stdout.read()) from None
-            time.sleep(0.1)
-    yield base
-    proc.terminate()
-    try:
-        proc.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
+    with start_controller(imported_db.url) as base:
+        yield base
 
 
 def _woz_and_trial(db) -> tuple[int, int]:

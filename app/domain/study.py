@@ -40,6 +40,9 @@ class StudyConfig(BaseModel):
     # Order lists as published (one row per planned participant), when imported.
     published_orders: dict[str, list[list[int]]] = Field(default_factory=dict)
     notes: list[str] = Field(default_factory=list)
+    # Evaluation studies: the BC model id behind each policy section ("natural", "guided").
+    models: dict[str, int] = Field(default_factory=dict)
+    natural_trials: int = Field(1, ge=1, le=20, description="natural trials per participant")
 
     @field_validator("candidate_hbfs")
     @classmethod

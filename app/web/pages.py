@@ -50,6 +50,11 @@ def study_page(
         raise HTTPException(404, f"study {study_id} not found")
     size = 60
     items, total = repo.list_episodes(s, study_id, offset=(max(page, 1) - 1) * size, limit=size)
+    overview = None
+    if st.source is None:
+        from app.services.runner import study_overview
+
+        overview = study_overview(request.app.state.db, study_id)
     return templates.TemplateResponse(
         request,
         "study.html",
@@ -59,6 +64,8 @@ def study_page(
             "total": total,
             "page": max(page, 1),
             "pages": max(1, -(-total // size)),
+            "overview": overview,
+            "csrf": request.state.user.csrf,
         },
     )
 

@@ -1,0 +1,344 @@
+"""Running a study: studies from templates, participants, and sessions driven by the pure
+state machine of app.domain.session_flow.
+
+The session's state is never stored as "current step": it is derived each time from the rows
+(consent, episodes with their flags, ratings, skipped trials, breaks taken), so a browser
+reload, a server restart or a controller crash resumes at the next unfinished step. Every
+action is validated and applied inside one write transaction (the write lock orders two taps).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from app.domain import session_flow as flow
+from app.domain.study import CONDITIONS_BY_KIND, StudyConfig, validate_condition
+from app.services.importer import new_participant_code
+from app.storage import audit
+from app.storage.db import Database
+from app.storage.models import (
+    Demographics,
+    Episode,
+    Participant,
+    Rating,
+    Section,
+    Study,
+    StudySession,
+    Trial,
+    utcnow,
+)
+
+CONSENT_VERSION = "v1"
+
+
+class RunnerError(ValueError):
+    def __init__(self, status: int, detail: str) -> None:
+        super().__init__(detail)
+        self.status, self.detail = status, detail
+
+
+def create_study(db: Database, name: str, kind: str, config: StudyConfig, actor: str) -> int:
+    if kind not in CONDITIONS_BY_KIND:
+        raise RunnerError(422, f"unknown study kind {kind!r}")
+    # Plan one participant now, so an impossible configuration fails at creation, not later.
+    try:
+        flow.plan_session(kind, config, 0, natural_trials=config.natural_trials)
+    except (ValueError, KeyError) as e:
+        raise RunnerError(422, f"study configuration: {e}") from None
+    with db.write() as s:
+        st = Study(name=name, kind=kind, task=config.task, config=config.model_dump())
+        s.add(st)
+        s.flush()
+        audit.record(s, actor, "study_created", f"study:{st.id}", {"kind": kind, "name": name})
+        return st.id
+
+
+def _config(study: Study) -> StudyConfig:
+    return StudyConfig.model_validate(study.config or {})
+
+
+def add_participant(
+    db: Database, study_id: int, demographics: dict[str, str | None] | None, actor: str
+) -> dict[str, Any]:
+    """A pseudonymous participant with a planned session: sections and trials as rows."""
+    with db.write() as s:
+        study = s.get(Study, study_id)
+        if study is None:
+            raise RunnerError(404, f"study {study_id} not found")
+        if study.source:
+            raise RunnerError(422, "published studies are read-only: create a new study")
+        index = len(
+            list(s.scalars(select(StudySession.id).where(StudySession.study_id == study_id)))
+        )
+        cfg = _config(study)
+        plan = flow.plan_session(study.kind, cfg, index, natural_trials=cfg.natural_trials)
+        p = Participant(code=new_participant_code())
+        s.add(p)
+        s.flush()
+        if demographics and any(demographics.values()):
+            s.add(Demographics(participant_id=p.id, **demographics))
+        sess = StudySession(
+            study_id=study_id,
+            participant_id=p.id,
+            status="planned",
+            participant_index=index,
+            state={},
+        )
+        s.add(sess)
+        s.flush()
+        for sec in plan.sections:
+            row = Section(
+                session_id=sess.id,
+                position=sec.position,
+                condition=validate_condition(sec.condition, study.kind),
+                block=sec.block,
+            )
+            s.add(row)
+            s.flush()
+            for t in sec.trials:
+                s.add(Trial(section_id=row.id, position=t.trial_position, status="planned"))
+        audit.record(s, actor, "participant_added", f"session:{sess.id}", {"code": p.code})
+        return {"participant_id": p.id, "code": p.code, "session_id": sess.id, "index": index}
+
+
+@dataclass
+class Loaded:
+    study: Study
+    session: StudySession
+    plan: flow.SessionPlan
+    facts: flow.SessionFacts
+    trial_ids: dict[tuple[int, int], int]
+
+
+def _load(s: Session, session_id: int) -> Loaded:
+    sess = s.get(StudySession, session_id)
+    if sess is None:
+        raise RunnerError(404, f"session {session_id} not found")
+    study = s.get(Study, sess.study_id)
+    if sess.participant_index is None:
+        raise RunnerError(422, "an imported session has no plan: it cannot be run")
+    cfg = _config(study)
+    plan = flow.plan_session(
+        study.kind, cfg, sess.participant_index, natural_trials=cfg.natural_trials
+    )
+    rows = s.execute(
+        select(Section.position, Trial.position, Trial.id, Trial.status, Trial.skipped_reason)
+        .join(Trial, Trial.section_id == Section.id)
+        .where(Section.session_id == session_id)
+    ).all()
+    trial_ids = {(sp, tp): tid for sp, tp, tid, _, _ in rows}
+    by_trial: dict[int, list[flow.EpisodeFact]] = {tid: [] for tid in trial_ids.values()}
+    for ep in s.scalars(
+        select(Episode).where(Episode.trial_id.in_(list(trial_ids.values()))).order_by(Episode.id)
+    ):
+        by_trial[ep.trial_id].append(flow.EpisodeFact(ep.id, ep.excluded, ep.incomplete))
+    rated = set(
+        s.scalars(
+            select(Rating.episode_id).where(
+                Rating.session_id == session_id, Rating.item == "performance"
+            )
+        )
+    )
+    trials = {}
+    for sp, tp, tid, status, reason in rows:
+        eps = tuple(by_trial[tid])
+        trials[(sp, tp)] = flow.TrialFacts(
+            episodes=eps,
+            rated=frozenset(e.id for e in eps if e.id in rated),
+            skipped=(reason or "skipped") if status == "skipped" else None,
+        )
+    state = sess.state or {}
+    facts = flow.SessionFacts(
+        consented=sess.consented_at is not None,
+        consent_version=sess.consent_version,
+        status=sess.status,
+        trials=trials,
+        breaks_taken=frozenset(state.get("breaks_taken", [])),
+        ended_reason=state.get("ended_reason"),
+    )
+    return Loaded(study, sess, plan, facts, trial_ids)
+
+
+def session_view(db: Database, session_id: int) -> dict[str, Any]:
+    with db.read() as s:
+        ld = _load(s, session_id)
+        participant = s.get(Participant, ld.session.participant_id)
+        step = flow.next_step(ld.plan, ld.facts)
+        return {
+            "session_id": session_id,
+            "study": {"id": ld.study.id, "name": ld.study.name, "kind": ld.study.kind},
+            "participant": participant.code,
+            "status": ld.session.status,
+            "step": step.to_dict(),
+            "message": step.message,
+            "progress": flow.progress(ld.plan, ld.facts),
+            "plan": ld.plan.to_dict(),
+            "open_rating": (ld.session.state or {}).get("open_rating"),
+            "trial_id": ld.trial_ids.get(step.trial.key) if step.trial else None,
+            "redo_target": _redo(ld),
+        }
+
+
+def _redo(ld: Loaded) -> dict[str, Any] | None:
+    target = flow.redo_target(ld.plan, ld.facts)
+    if target is None:
+        return None
+    trial, eid = target
+    return {"trial": list(trial.key), "episode_id": eid}
+
+
+def act(db: Database, session_id: int, action: flow.Action, actor: str) -> dict[str, Any]:
+    """Validate and apply one action in one transaction."""
+    with db.write() as s:
+        ld = _load(s, session_id)
+        try:
+            flow.validate_action(ld.plan, ld.facts, action)
+        except flow.FlowError as e:
+            raise RunnerError(409, str(e)) from None
+        if not flow.is_noop(ld.plan, ld.facts, action):
+            _apply(s, ld, action)
+            audit.record(
+                s,
+                actor,
+                f"session_{action.kind}",
+                f"session:{session_id}",
+                {k: v for k, v in vars(action).items() if v not in (None, False)},
+            )
+    return session_view(db, session_id)
+
+
+def _apply(s: Session, ld: Loaded, a: flow.Action) -> None:
+    sess = ld.session
+    state = dict(sess.state or {})
+    now = utcnow()
+    if a.kind == "consent":
+        sess.consent_version, sess.consented_at = a.consent_version, now
+        sess.status, sess.started_at = "running", sess.started_at or now
+    elif a.kind == "redo":
+        ep = s.get(Episode, a.episode_id)
+        ep.excluded, ep.excluded_reason = True, f"redo: {a.reason}"
+        state["open_rating"] = None
+    elif a.kind == "skip":
+        trial = s.get(Trial, ld.trial_ids[tuple(a.trial)])
+        trial.status, trial.skipped_reason = "skipped", a.reason
+        state["open_rating"] = None
+    elif a.kind == "pause":
+        sess.status = "paused"
+    elif a.kind == "resume":
+        sess.status = "running"
+    elif a.kind == "end_early":
+        sess.status, sess.ended_at = "ended_early", now
+        state["ended_reason"], state["open_rating"] = a.reason, None
+    elif a.kind == "continue_after_break":
+        state["breaks_taken"] = sorted({*state.get("breaks_taken", []), a.section_position})
+    elif a.kind == "finish":
+        sess.status, sess.ended_at = "completed", now
+    # start_recording, episode_recorded and rate leave their trace elsewhere (the controller
+    # writes the episode, the tablet the rating); validating them is the runner's part.
+    sess.state = state
+
+
+def recording_request(
+    db: Database, session_id: int, replay_episode_id: int | None
+) -> dict[str, Any]:
+    """What the controller needs to record the current trial (validated as start_recording)."""
+    with db.read() as s:
+        ld = _load(s, session_id)
+        step = flow.next_step(ld.plan, ld.facts)
+        if step.trial is None:
+            raise RunnerError(409, f"nothing to record: {step.message}")
+        try:
+            flow.validate_action(
+                ld.plan, ld.facts, flow.Action("start_recording", trial=step.trial.key)
+            )
+        except flow.FlowError as e:
+            raise RunnerError(409, str(e)) from None
+        cfg = _config(ld.study)
+        mode = step.trial.controller_mode
+        if mode.startswith("bc:") and not mode[3:].isdigit():
+            model_id = cfg.models.get(mode[3:])
+            if model_id is None:
+                raise RunnerError(422, f"no {mode[3:]} BC model chosen for this study")
+            mode = f"bc:{model_id}"
+        return {
+            "trial_id": ld.trial_ids[step.trial.key],
+            "mode": mode,
+            "study_id": ld.study.id,
+            "r_div": cfg.r_div,
+            "steps": cfg.steps,
+            "step_period": cfg.step_period,
+            "replay_episode_id": replay_episode_id,
+        }
+
+
+def study_overview(db: Database, study_id: int) -> dict[str, Any]:
+    """Progress per participant, the counterbalancing table and data health."""
+    with db.read() as s:
+        study = s.get(Study, study_id)
+        if study is None:
+            raise RunnerError(404, f"study {study_id} not found")
+        sessions = list(
+            s.scalars(
+                select(StudySession)
+                .where(StudySession.study_id == study_id)
+                .order_by(StudySession.id)
+            )
+        )
+        rows = []
+        for sess in sessions:
+            p = s.get(Participant, sess.participant_id)
+            row = {
+                "session_id": sess.id,
+                "code": p.code,
+                "status": sess.status,
+                "excluded": p.excluded,
+            }
+            if sess.participant_index is not None:
+                ld = _load(s, sess.id)
+                pr = flow.progress(ld.plan, ld.facts)
+                row |= {
+                    "done": pr["done"],
+                    "total": pr["total"],
+                    "step": flow.next_step(ld.plan, ld.facts).kind,
+                }
+            rows.append(row)
+        eps = list(s.scalars(select(Episode).where(Episode.study_id == study_id)))
+        rated = set(
+            s.scalars(
+                select(Rating.episode_id)
+                .join(Episode, Episode.id == Rating.episode_id)
+                .where(Episode.study_id == study_id)
+            )
+        )
+        needs_rating = study.kind != "hbf_collection"
+        health = {
+            "episodes": len(eps),
+            "incomplete": [e.id for e in eps if e.incomplete],
+            "excluded": [{"id": e.id, "reason": e.excluded_reason} for e in eps if e.excluded],
+            "missing_ratings": [
+                e.id
+                for e in eps
+                if needs_rating and not e.incomplete and not e.excluded and e.id not in rated
+            ],
+        }
+        cfg = _config(study)
+        try:
+            table = flow.order_table(study.kind, cfg, max(len(sessions), 1) + 3)
+        except (ValueError, KeyError) as e:
+            table, health["orders_note"] = [], str(e)
+        return {
+            "study": {
+                "id": study.id,
+                "name": study.name,
+                "kind": study.kind,
+                "source": study.source,
+            },
+            "config": cfg.model_dump(),
+            "participants": rows,
+            "order_table": table,
+            "health": health,
+        }

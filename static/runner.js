@@ -1,0 +1,85 @@
+// The session runner: the server derives the current step from what is recorded, so this page
+// only shows that step and sends the experimenter's actions; a reload shows the same state.
+const root = document.getElementById('runner');
+const sid = root.dataset.session;
+const csrf = () => (document.cookie.match(/(?:^|; )csrf_token=([^;]+)/) || [])[1] || '';
+let view = null;
+
+async function api(method, path, body) {
+  const r = await fetch(path, {method, headers: {'Content-Type': 'application/json', 'X-CSRF-Token': csrf()},
+    body: body === undefined ? undefined : JSON.stringify(body)});
+  const data = await r.json().catch(() => ({}));
+  if (!r.ok) throw new Error(data.detail || r.statusText);
+  return data;
+}
+function showError(e) { const p = document.getElementById('error'); p.hidden = !e; p.textContent = e ? String(e.message || e) : ''; }
+
+function render(v) {
+  view = v;
+  document.getElementById('status').textContent = v.status;
+  document.getElementById('progress').textContent = `${v.progress.done} / ${v.progress.total}`;
+  document.getElementById('step-kind').textContent = v.step.kind;
+  document.getElementById('step-message').textContent = v.message;
+  const t = v.step.trial;
+  document.getElementById('instructions').innerHTML = t ?
+    `<p><b>Experimenter:</b> ${t.experimenter_instructions}</p><p><b>Participant:</b> ${t.participant_instructions}</p>` : '';
+  const k = v.step.kind;
+  const show = {consent: k === 'consent', record: ['instructions', 'record'].includes(k), stop: true,
+    open_rating: k === 'rating', continue_after_break: k === 'break', finish: k === 'done' && v.status !== 'completed',
+    pause: !['paused', 'done', 'ended'].includes(k), resume: k === 'paused', redo: !!v.redo_target,
+    skip: !!t && !['paused', 'ended'].includes(k), end_early: !['ended'].includes(k) && v.status !== 'completed'};
+  for (const b of document.querySelectorAll('[data-act]')) b.hidden = !show[b.dataset.act];
+  const tbody = document.querySelector('#plan tbody');
+  tbody.innerHTML = '';
+  for (const s of v.plan.sections) for (const tr of s.trials) {
+    const cur = t && t.section_position === tr.section_position && t.trial_position === tr.trial_position;
+    const st = (v.progress.sections.find((x) => x.position === s.position) || {}).status || '';
+    tbody.insertAdjacentHTML('beforeend', `<tr class="${cur ? 'current' : ''}"><td>${s.position}</td><td>${s.condition}</td><td>${tr.trial_position}</td><td>${st}</td></tr>`);
+  }
+}
+
+async function refresh() { try { render(await api('GET', `/api/sessions/${sid}`)); } catch (e) { showError(e); } }
+
+async function act(kind) {
+  showError(null);
+  const t = view && view.step.trial;
+  const key = t ? [t.section_position, t.trial_position] : null;
+  try {
+    if (kind === 'record') { await api('POST', `/api/sessions/${sid}/record`); }
+    else if (kind === 'stop') { await api('POST', '/api/controller/stop'); }
+    else if (kind === 'open_rating') { await api('POST', `/api/sessions/${sid}/open-rating`, {episode_id: view.step.episode_id}); }
+    else {
+      const body = {kind};
+      if (kind === 'consent') body.consent_version = root.dataset.consent;
+      if (kind === 'skip') { body.trial = key; body.reason = prompt('Why skip this trial?'); if (!body.reason) return; }
+      if (kind === 'redo') { body.episode_id = view.redo_target.episode_id; body.reason = prompt('Why redo? (the old episode is kept, marked excluded)'); if (!body.reason) return; }
+      if (kind === 'end_early') { body.reason = prompt('Why end the session early?'); if (!body.reason) return; }
+      if (kind === 'continue_after_break') body.section_position = view.step.section_position;
+      render(await api('POST', `/api/sessions/${sid}/actions`, body));
+      return;
+    }
+  } catch (e) { showError(e); }
+  refresh();
+}
+document.addEventListener('click', (e) => { const b = e.target.closest('[data-act]'); if (b) act(b.dataset.act); });
+document.getElementById('estop').addEventListener('click', () => api('POST', '/api/controller/estop').catch(showError));
+document.getElementById('estop-release').addEventListener('click', () => api('POST', '/api/controller/estop/release').catch(showError));
+document.getElementById('pair').addEventListener('click', async () => {
+  try { const p = await api('POST', `/api/sessions/${sid}/tablet`);
+    document.getElementById('tablet-link').innerHTML = `<a id="tablet-url" href="${p.url}">${p.url}</a>`;
+    document.getElementById('qr').innerHTML = p.qr_svg; } catch (e) { showError(e); }
+});
+document.getElementById('unpair').addEventListener('click', () => api('DELETE', `/api/sessions/${sid}/tablet`).then(() => {
+  document.getElementById('tablet-link').textContent = 'revoked'; document.getElementById('qr').innerHTML = ''; }).catch(showError));
+
+const live = new EventSource('/api/controller/live');
+live.onmessage = (m) => {
+  try { const s = JSON.parse(m.data);
+    document.getElementById('ctl-status').textContent = `controller: ${s.status}${s.estop ? ' (E-STOP)' : ''}`;
+    document.getElementById('live').textContent = JSON.stringify({status: s.status, step: s.step, joints: s.joints, skeleton: s.skeleton, timing: s.timing}, null, 1);
+    if (s.status !== (live.last || s.status)) refresh();
+    live.last = s.status;
+  } catch (e) { /* ignore a partial message */ }
+};
+setInterval(refresh, 1500);
+refresh();
