@@ -27,7 +27,12 @@ setup-dev: $(VENV)/.dev
 run: setup
 	$(PY) -m app migrate
 	$(PY) -m app load-demo
-	$(PY) -m app serve
+	# The controller runs as its own process beside the server (a crash of one leaves the
+	# other up); it stops when the server stops.
+	$(PY) -m app controller & ctl=$$!; trap 'kill $$ctl 2>/dev/null' EXIT INT TERM; $(PY) -m app serve
+
+controller: setup
+	$(PY) -m app controller
 
 test: setup-dev
 	$(PY) -m pytest -q

@@ -163,8 +163,26 @@ def cmd_train_bc(args: argparse.Namespace) -> int:
 def cmd_evaluate_bc(args: argparse.Namespace) -> int:
     import json
 
-    from app.services.bc_jobs import BCError, evaluate_models
+    from app.services.bc_jobs import BCError, evaluate_models, lopo_evaluate
 
+    if args.lopo:
+        if args.models or args.study is None:
+            raise UsageError(
+                "--lopo trains its own folds: give --study (and --dataset), no model ids"
+            )
+        try:
+            res = lopo_evaluate(_db(), int(args.study), args.dataset, args.epochs, args.seed)
+        except (BCError, LookupError) as e:
+            raise UsageError(str(e)) from None
+        print(
+            f"leave-one-participant-out, {res['dataset']}, {res['folds']} folds, "
+            f"{res['epochs']} epochs: e_imit {res['e_imit_mean']:.4f} ± {res['e_imit_sd']:.4f} rad"
+        )
+        if args.json:
+            Path(args.json).write_text(json.dumps(res, indent=2))
+        return 0
+    if not args.models or len(args.models) > 2:
+        raise UsageError("give one or two model ids (or --lopo --study ID)")
     try:
         res = evaluate_models(_db(), [int(x) for x in args.models], args.exclude_flag or ())
     except BCError as e:
@@ -286,7 +304,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.set_defaults(func=cmd_train_bc)
 
     sp = sub.add_parser("evaluate-bc", help="imitation error of models on the WoZ runs")
-    sp.add_argument("models", nargs="+", help="one or two model ids")
+    sp.add_argument("models", nargs="*", help="one or two model ids")
+    sp.add_argument("--lopo", action="store_true", help="leave-one-participant-out instead")
+    sp.add_argument("--study", help="with --lopo: the HBF collection study")
+    sp.add_argument("--dataset", default="natural", choices=["natural", "guided"])
+    sp.add_argument("--epochs", type=int, default=500)
+    sp.add_argument("--seed", type=int, default=0)
     sp.add_argument("--exclude-flag", action="append", help="leave out episodes with this flag")
     sp.add_argument("--json", help="also write the results to this file")
     sp.set_defaults(func=cmd_evaluate_bc)

@@ -17,6 +17,19 @@ async function poll() {
 }
 document.addEventListener('click', async (e) => {
   if (!e.target.matches('button.cancel')) return;
-  await fetch('/api/bc/jobs/' + e.target.dataset.job + '/cancel', {method: 'POST'});
+  await fetch('/api/bc/jobs/' + e.target.dataset.job + '/cancel', {method: 'POST', headers: {'X-CSRF-Token': (document.cookie.match(/(?:^|; )csrf_token=([^;]+)/) || [])[1] || ''}});
 });
 poll();
+
+const csrf = () => (document.cookie.match(/(?:^|; )csrf_token=([^;]+)/) || [])[1] || '';
+document.getElementById('train').addEventListener('submit', async (e) => {
+  e.preventDefault();
+  const f = e.target;
+  const body = {study_id: Number(f.study_id.value), epochs: Number(f.epochs.value),
+    datasets: ['natural', 'guided'].filter((d) => f[d].checked),
+    seeds: f.seeds.value.split(',').map((x) => Number(x.trim())).filter((x) => !Number.isNaN(x))};
+  const r = await fetch('/api/bc/jobs', {method: 'POST', headers: {'Content-Type': 'application/json', 'X-CSRF-Token': csrf()}, body: JSON.stringify(body)});
+  if (r.ok) { location.reload(); return; }
+  const err = await r.json().catch(() => ({detail: r.statusText}));
+  const p = document.getElementById('train-error'); p.hidden = false; p.textContent = err.detail;
+});

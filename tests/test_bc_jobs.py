@@ -183,3 +183,23 @@ def test_reproduce_fills_bc(published_dir, tmp_path):
         assert bc[d]["e_imit_mean"] == pytest.approx(vals.mean())
     assert set(bc["test"]) == {"t", "df", "p", "d_z", "n"} and bc["test"]["df"] == 15
     assert "Behavioural cloning" in (out / "report.html").read_text()
+
+
+def test_leave_one_participant_out(imported_db, monkeypatch, tmp_path, capsys):
+    from app.cli import main
+    from app.config import get_settings
+
+    res = bc_jobs.lopo_evaluate(imported_db, _hbf(imported_db), "natural", epochs=2)
+    assert res["folds"] == 15 and len(res["per_participant"]) == 15
+    vals = np.array(list(res["per_participant"].values()))
+    assert res["e_imit_mean"] == pytest.approx(vals.mean()) and (vals > 0).all()
+    monkeypatch.setenv("APP_DATABASE_URL", imported_db.url)
+    get_settings.cache_clear()
+    try:
+        assert (
+            main(["evaluate-bc", "--lopo", "--study", str(_hbf(imported_db)), "--epochs", "1"]) == 0
+        )
+        assert "15 folds" in capsys.readouterr().out
+        assert main(["evaluate-bc", "--lopo"]) == 2
+    finally:
+        get_settings.cache_clear()

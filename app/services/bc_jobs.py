@@ -464,3 +464,66 @@ def run_job(
         j.status, j.result, j.error, j.finished_at = status, result, error, utcnow()
         audit.record(s, "bc", f"job_{status}", f"job:{job_id}", {"result": result})
         return job_dict(j)
+
+
+def lopo_evaluate(
+    db: Database,
+    study_id: int,
+    dataset: str = "natural",
+    epochs: int = 500,
+    seed: int = 0,
+    progress: Callable[[int, list[float]], None] | None = None,
+) -> dict[str, Any]:
+    """Leave-one-participant-out: for each participant of the training set, a model trained on
+    everyone else's demonstrations, scored (e_imit) on that participant's own demonstrations.
+
+    It asks how well the recipe generalises to a person the policy has never seen; all the
+    held-out models train stacked in one run (same recipe, one model per fold).
+    """
+    from app.bc.train import train_policies
+
+    ts = training_set(db, study_id, dataset, seed)
+    people = sorted({e.label for e in ts.episodes}, key=lambda w: (len(w), w))
+    if len(people) < 2:
+        raise BCError("leave-one-participant-out needs at least two participants")
+    with db.read() as s:
+        task = get_task(s.get(Study, study_id).task)
+    folds = [
+        TrainingSet(
+            f"{dataset} without {p}",
+            study_id,
+            [e for e in ts.episodes if e.label != p],
+            ts.subsample_seed,
+            ts.note,
+        )
+        for p in people
+    ]
+    t0 = time.perf_counter()
+    trained = train_policies(
+        [_bc_dataset(f, task.window) for f in folds],
+        [seed],
+        train_config(epochs),
+        progress=progress,
+    )
+    seconds = time.perf_counter() - t0
+    per = {
+        p: float(
+            np.mean(
+                list(
+                    imitation_error_table(
+                        tp.policy, [e for e in ts.episodes if e.label == p]
+                    ).values()
+                )
+            )
+        )
+        for p, tp in zip(people, trained, strict=True)
+    }
+    return {
+        "dataset": dataset,
+        "epochs": epochs,
+        "seed": seed,
+        "folds": len(people),
+        "train_seconds": round(seconds, 2),
+        **summarise(per),
+        "note": "each participant's demonstrations scored by a model trained without them",
+    }

@@ -8,7 +8,7 @@ from pydantic import BaseModel, Field
 from sqlalchemy import select
 
 from app.services import bc_jobs
-from app.storage.models import BCModel, Job
+from app.storage.models import BCModel, Job, Study
 from app.web.deps import get_db
 from app.web.errors import ErrorOut
 from app.web.pages import templates
@@ -95,7 +95,13 @@ def bc_page(request: Request) -> HTMLResponse:
         jobs = [
             bc_jobs.job_dict(j) for j in s.scalars(select(Job).order_by(Job.id.desc()).limit(20))
         ]
+        studies = [
+            {"id": st.id, "name": st.name}
+            for st in s.scalars(
+                select(Study).where(Study.kind == "hbf_collection").order_by(Study.id)
+            )
+        ]
     chart = line_chart(curves, None, "Training NLL per epoch", "epoch", "NLL") if curves else ""
     return templates.TemplateResponse(
-        request, "bc.html", {"models": models_, "jobs": jobs, "chart": chart}
+        request, "bc.html", {"models": models_, "jobs": jobs, "chart": chart, "studies": studies}
     )
