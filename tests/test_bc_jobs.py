@@ -105,6 +105,8 @@ def test_background_job_runs_in_its_own_process_and_can_be_cancelled(
     assert [m["id"] for m in models] == done["result"]["model_ids"]
     page = client.get("/bc")
     assert page.status_code == 200 and "natural BC (seed 0)" in page.text
+    assert "Imitation error" in page.text and "16 participants" in page.text
+    n_models = len(client.get("/api/bc/models").json())
     # A long job, cancelled while it runs: stops between epochs, stores nothing.
     r = client.post(
         "/api/bc/jobs", json={"study_id": sid, "datasets": ["guided"], "seeds": [0], "epochs": 5000}
@@ -114,6 +116,7 @@ def test_background_job_runs_in_its_own_process_and_can_be_cancelled(
     assert client.post(f"/api/bc/jobs/{long_id}/cancel").json()["cancel_requested"] is True
     final = _wait(client, long_id, lambda j: j["status"] not in ("queued", "running"))
     assert final["status"] == "cancelled" and final["result"] == {"model_ids": []}
+    assert len(client.get("/api/bc/models").json()) == n_models  # no half-written model row
     with imported_db.read() as s:
         assert s.get(Job, long_id).pid is not None
     bad = client.post("/api/bc/jobs", json={"study_id": 999, "epochs": 2})

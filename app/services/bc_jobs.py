@@ -163,9 +163,19 @@ def train_and_store(
     )
     out_dir = out_dir or models_dir()
     version = code_version()
+    try:
+        test_set = wizard_of_oz_episodes(db)
+    except BCError:
+        test_set = []
+    evaluations = [
+        {**summarise(imitation_error_table(tp.policy, test_set)), "test": "wizard_of_oz"}
+        if test_set and not tp.cancelled
+        else None
+        for tp in trained_all
+    ]
     ids = []
     with db.write() as s:
-        for (ds, seed, ts), tp in zip(sets, trained_all, strict=True):
+        for (ds, seed, ts), tp, ev in zip(sets, trained_all, evaluations, strict=True):
             if tp.cancelled:
                 continue
             row = BCModel(
@@ -180,6 +190,7 @@ def train_and_store(
                 | {"epochs": epochs},
                 dataset_snapshot=ts.snapshot(),
                 loss_curve=[float(x) for x in tp.loss_curve],
+                evaluation=ev,
                 train_seconds=float(tp.train_seconds),
                 code_version=version,
             )

@@ -252,6 +252,8 @@ class BCModel(Base):
     # Episode ids and their content hashes at training time.
     dataset_snapshot: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     loss_curve: Mapped[list[float]] = mapped_column(JSON, default=list)
+    # e_imit on the Wizard-of-Oz test demonstrations at training time (None: no test set).
+    evaluation: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     train_seconds: Mapped[float] = mapped_column(Float, default=0.0)
     code_version: Mapped[str] = mapped_column(String(64), default="unknown")
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

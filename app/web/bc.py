@@ -37,6 +37,9 @@ def _model_dict(m: BCModel) -> dict:
         "n_episodes": len(m.dataset_snapshot.get("episodes", [])),
         "dataset_note": m.dataset_snapshot.get("note"),
         "final_loss": m.loss_curve[-1] if m.loss_curve else None,
+        "e_imit_mean": (m.evaluation or {}).get("e_imit_mean"),
+        "e_imit_sd": (m.evaluation or {}).get("e_imit_sd"),
+        "e_imit_n": len((m.evaluation or {}).get("per_participant", {})),
         "train_seconds": m.train_seconds,
         "code_version": m.code_version,
         "created_at": m.created_at.isoformat() if m.created_at else None,
@@ -90,7 +93,21 @@ def models(request: Request) -> list[dict]:
 def bc_page(request: Request) -> HTMLResponse:
     with get_db(request).read() as s:
         ms = list(s.scalars(select(BCModel).order_by(BCModel.id)))
-        models_ = [_model_dict(m) for m in ms]
+        models_ = [
+            _model_dict(m)
+            | {
+                "curve_svg": line_chart(
+                    [(m.name, m.loss_curve)],
+                    None,
+                    "NLL per epoch",
+                    "epoch",
+                    "NLL",
+                    width=360,
+                    height=180,
+                )
+            }
+            for m in ms
+        ]
         curves = [(m.name, m.loss_curve) for m in ms[-6:]]
         jobs = [
             bc_jobs.job_dict(j) for j in s.scalars(select(Job).order_by(Job.id.desc()).limit(20))
