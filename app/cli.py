@@ -247,6 +247,24 @@ def _demo_admin(db) -> None:
     print(f"created user 'admin' with password {password} (log in at /login; change it)")
 
 
+def cmd_verify(args: argparse.Namespace) -> int:
+    from app.services.verify import verify_database, verify_export
+
+    problems = verify_database(_db())
+    for f in args.exports:
+        problems += verify_export(Path(f))
+    if problems:
+        print(f"error: {problems[0]}", file=sys.stderr)
+        for p in problems[1:]:
+            print(f"  also: {p}", file=sys.stderr)
+        return 2
+    print(
+        "audit chain intact, every episode matches its content hash"
+        + (f", {len(args.exports)} export manifest(s) match" if args.exports else "")
+    )
+    return 0
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -295,6 +313,10 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--role", default="experimenter", choices=["admin", "experimenter"])
     sp.add_argument("--password-stdin", action="store_true", help="read the password from stdin")
     sp.set_defaults(func=cmd_create_user)
+
+    sp = sub.add_parser("verify", help="check the audit chain, episode hashes, export manifests")
+    sp.add_argument("exports", nargs="*", help="export zips to check against their manifests")
+    sp.set_defaults(func=cmd_verify)
 
     sp = sub.add_parser("train-bc", help="train a behavioural-cloning policy (progress bar)")
     sp.add_argument("--study", required=True, help="HBF collection study id")

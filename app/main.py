@@ -12,6 +12,11 @@ from app.config import ROOT, Settings, get_settings
 from app.storage.db import Database
 from app.web import account, admin, api, auth, bc, errors, pages, results, runner, tablet
 
+CSP = (
+    "default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data:; "
+    "connect-src 'self'; frame-ancestors 'none'; base-uri 'self'; form-action 'self'"
+)
+
 
 def create_app(settings: Settings | None = None, db: Database | None = None) -> FastAPI:
     settings = settings or get_settings()
@@ -24,6 +29,18 @@ def create_app(settings: Settings | None = None, db: Database | None = None) -> 
     application.state.db = db or Database(settings.database_url, settings.sqlite_busy_timeout_ms)
     application.state.login_limiter = auth.LoginLimiter()
     errors.install(application)
+
+    @application.middleware("http")
+    async def _security_headers(request: Request, call_next):
+        response = await call_next(request)
+        h = response.headers
+        h.setdefault("X-Content-Type-Options", "nosniff")
+        h.setdefault("Referrer-Policy", "no-referrer")
+        h.setdefault("X-Frame-Options", "DENY")
+        # The interactive API docs load Swagger UI from a CDN; everything else is ours.
+        if not request.url.path.startswith(("/docs", "/redoc")):
+            h.setdefault("Content-Security-Policy", CSP)
+        return response
 
     @application.exception_handler(auth.LoginRequired)
     async def _to_login(request: Request, _exc: auth.LoginRequired) -> RedirectResponse:

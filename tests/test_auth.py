@@ -206,3 +206,47 @@ def test_login_never_redirects_off_site(imported_db, client_for, target):
         follow_redirects=False,
     )
     assert r.headers["location"] == "/"
+
+
+def test_security_headers_on_pages_api_and_tablet(imported_db, client_for):
+    c = client_for(imported_db)
+    for path in ("/", "/api/studies", "/login", "/static/style.css"):
+        h = c.get(path).headers
+        assert h["x-content-type-options"] == "nosniff", path
+        assert h["referrer-policy"] == "no-referrer"
+        assert "frame-ancestors 'none'" in h["content-security-policy"]
+        assert "script-src 'self'" in h["content-security-policy"]
+        assert "unsafe-inline" not in h["content-security-policy"]
+
+
+def test_no_template_has_inline_script():
+    from pathlib import Path
+
+    # controller.html and camera.html are served by the controller process, not this app.
+    for t in Path("templates").glob("*.html"):
+        if t.name in ("controller.html", "camera.html"):
+            continue
+        text = t.read_text()
+        assert "<script>" not in text and " onclick=" not in text, t
+
+
+def test_exports_never_carry_demographics(imported_db, client_for):
+    import io
+    import zipfile
+
+    c = client_for(imported_db)
+    r = c.post("/api/studies", json={"name": "demo check", "kind": "hbf_collection"})
+    sid = r.json()["id"]
+    c.post(
+        f"/api/studies/{sid}/participants",
+        json={"age_band": "UNIQUE-AGE-BAND", "gender": "UNIQUE-GENDER"},
+    )
+    for study in (sid, 1):
+        for fmt in ("published", "csv"):
+            blob = c.get(f"/api/studies/{study}/export", params={"format": fmt}).content
+            with zipfile.ZipFile(io.BytesIO(blob)) as z:
+                for name in z.namelist():
+                    data = z.read(name)
+                    assert b"UNIQUE-AGE-BAND" not in data and b"UNIQUE-GENDER" not in data
+    for path in ("/api/episodes", f"/api/studies/{sid}", f"/api/studies/{sid}/overview"):
+        assert "UNIQUE-GENDER" not in c.get(path).text
