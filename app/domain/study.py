@@ -43,6 +43,17 @@ class StudyConfig(BaseModel):
     # Evaluation studies: the BC model id behind each policy section ("natural", "guided").
     models: dict[str, int] = Field(default_factory=dict)
     natural_trials: int = Field(1, ge=1, le=20, description="natural trials per participant")
+    # End-of-session questionnaire blocks on the tablet (app.domain.questionnaires.BLOCKS).
+    questionnaires: list[str] = Field(default_factory=list)
+
+    @field_validator("questionnaires")
+    @classmethod
+    def _blocks(cls, v: list[str]) -> list[str]:
+        from app.domain.questionnaires import get_block
+
+        for b in v:
+            get_block(b)
+        return v
 
     @field_validator("candidate_hbfs")
     @classmethod

@@ -51,6 +51,7 @@ def submit_rating(
     actor: str = "tablet",
     only_existing: bool = False,
     close_open_rating: bool = False,
+    scale: tuple[int, int] = (1, 5),
 ) -> RatingResult:
     """Store one answer, once.
 
@@ -58,8 +59,9 @@ def submit_rating(
     tablet's rating is no longer open). ``close_open_rating``: in the same transaction, close
     the session's open rating so the tablet locks again.
     """
-    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 5:
-        raise RatingError(422, f"value: must be an integer from 1 to 5, got {value!r}")
+    lo, hi = scale
+    if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
+        raise RatingError(422, f"value: must be an integer from {lo} to {hi}, got {value!r}")
     for attempt in range(2):
         try:
             with db.write() as s:
@@ -100,6 +102,8 @@ def submit_rating(
                     episode_id=episode_id,
                     item=item,
                     value=value,
+                    scale_min=lo,
+                    scale_max=hi,
                     client_request_id=client_request_id,
                 )
                 s.add(r)

@@ -14,10 +14,13 @@ import segno
 from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.responses import HTMLResponse, JSONResponse
 from pydantic import BaseModel, Field
+from sqlalchemy import select
 
+from app.domain.questionnaires import get_block
+from app.domain.questionnaires import item as questionnaire_item
 from app.services.ratings import LIKERT_ANCHORS, RatingError, submit_rating
 from app.storage import audit
-from app.storage.models import StudySession
+from app.storage.models import Rating, StudySession
 from app.web import auth
 from app.web.deps import get_db
 from app.web.errors import ErrorOut
@@ -35,6 +38,15 @@ class TabletState(BaseModel):
     item: str | None = None
     question: str | None = None
     anchors: dict[int, str] = Field(default_factory=dict)
+    # End-of-session questionnaire: the blocks open now and the item ids already answered.
+    questionnaire: list[dict] | None = None
+    answered: list[str] = Field(default_factory=list)
+
+
+class TabletAnswer(BaseModel):
+    item: str = Field(min_length=3, max_length=80)
+    value: int = Field(strict=True)
+    client_request_id: str = Field(min_length=8, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
 
 
 LikertValue = Annotated[int, Field(strict=True, ge=1, le=5)]
@@ -50,6 +62,23 @@ def _open_rating(db, session_id: int) -> dict | None:
     with db.read() as s:
         sess = s.get(StudySession, session_id)
         return (sess.state or {}).get("open_rating") if sess else None
+
+
+def _open_questionnaire(db, session_id: int) -> list[str]:
+    with db.read() as s:
+        sess = s.get(StudySession, session_id)
+        return list((sess.state or {}).get("open_questionnaire") or []) if sess else []
+
+
+def _answered(db, session_id: int) -> list[str]:
+    with db.read() as s:
+        return sorted(
+            s.scalars(
+                select(Rating.item).where(
+                    Rating.session_id == session_id, Rating.episode_id.is_(None)
+                )
+            )
+        )
 
 
 def tablet_token_session(request: Request, token: str) -> int:
@@ -69,7 +98,15 @@ def tablet_page(request: Request, token: str) -> HTMLResponse:
 )
 def tablet_state(request: Request, token: str) -> dict:
     sid = tablet_token_session(request, token)
-    open_ = _open_rating(get_db(request), sid)
+    db = get_db(request)
+    open_ = _open_rating(db, sid)
+    blocks = _open_questionnaire(db, sid)
+    if blocks:
+        return {
+            "open": True,
+            "questionnaire": [get_block(b).to_dict() for b in blocks],
+            "answered": _answered(db, sid),
+        }
     if not open_:
         return {"open": False}
     return {
@@ -124,6 +161,50 @@ def tablet_rate(request: Request, token: str, body: TabletRating):
     return JSONResponse(res.rating, status_code=201 if res.created else 200)
 
 
+@router.post(
+    "/api/tablet/{token}/answers",
+    status_code=201,
+    responses={
+        200: {"description": "already stored (retry)"},
+        404: {"model": ErrorOut},
+        409: {"model": ErrorOut},
+        422: {"model": ErrorOut},
+    },
+)
+def tablet_answer(request: Request, token: str, body: TabletAnswer):
+    """One questionnaire item; the questionnaire closes when every item is answered."""
+    db = get_db(request)
+    sid = tablet_token_session(request, token)
+    try:
+        block, _ = questionnaire_item(body.item)
+    except ValueError as e:
+        raise HTTPException(422, str(e)) from None
+    open_blocks = _open_questionnaire(db, sid)
+    try:
+        res = submit_rating(
+            db,
+            sid,
+            body.value,
+            body.client_request_id,
+            None,
+            body.item,
+            actor="tablet",
+            only_existing=block.id not in open_blocks,
+            scale=(block.scale_min, block.scale_max),
+        )
+    except RatingError as e:
+        raise HTTPException(e.status, e.detail) from None
+    wanted = {it.id for b in open_blocks for it in get_block(b).items}
+    if wanted and wanted <= set(_answered(db, sid)):
+        with db.write() as s:
+            sess = s.get(StudySession, sid)
+            sess.state = {**(sess.state or {}), "open_questionnaire": None}
+            audit.record(
+                s, "tablet", "questionnaire_done", f"session:{sid}", {"blocks": open_blocks}
+            )
+    return JSONResponse(res.rating, status_code=201 if res.created else 200)
+
+
 # -- experimenter side --------------------------------------------------------------------------
 
 
@@ -153,6 +234,29 @@ def pair_tablet(request: Request, session_id: int, user=Depends(auth.require_use
 @experimenter.delete("/api/sessions/{session_id}/tablet")
 def unpair_tablet(request: Request, session_id: int, user=Depends(auth.require_user)) -> dict:
     return {"revoked": auth.revoke_tablet_tokens(get_db(request), session_id, user.username)}
+
+
+@experimenter.post(
+    "/api/sessions/{session_id}/open-questionnaire",
+    responses={404: {"model": ErrorOut}, 422: {"model": ErrorOut}},
+)
+def open_questionnaire(request: Request, session_id: int, user=Depends(auth.require_user)) -> dict:
+    from app.domain.study import StudyConfig
+    from app.storage.models import Study
+
+    db = get_db(request)
+    with db.write() as s:
+        sess = s.get(StudySession, session_id)
+        if sess is None:
+            raise HTTPException(404, f"session {session_id} not found")
+        blocks = StudyConfig.model_validate(s.get(Study, sess.study_id).config).questionnaires
+        if not blocks:
+            raise HTTPException(422, "this study has no questionnaire blocks")
+        sess.state = {**(sess.state or {}), "open_questionnaire": blocks, "open_rating": None}
+        audit.record(
+            s, user.username, "questionnaire_opened", f"session:{session_id}", {"blocks": blocks}
+        )
+    return {"open_questionnaire": blocks}
 
 
 @experimenter.post("/api/sessions/{session_id}/open-rating")
