@@ -22,7 +22,52 @@ PARTS = {
     "app": ["scripts/bench_app.py"],
     "bc": ["scripts/bench_bc.py"],
     "controller": ["scripts/bench_controller.py"],
+    "load": ["scripts/load_test.py", "--seconds", "20"],
 }
+
+
+def rows_of(name: str, part: dict) -> list[tuple[str, float | None, float | None, str, str]]:
+    """(figure, median, p99, unit, target [; ratio to the in-process baseline])."""
+    out = []
+    if name == "app":
+        for r in part["rows"]:
+            out.append((r["name"], r["median"], r["p99"], "ms", r.get("target", "")))
+    elif name == "bc":
+        t = part["stacked_train_seconds"]
+        base = part["baseline_extrapolated_seconds"]
+        out.append(("BC training, both models, 500 epochs (wall)", t, None, "s",
+                    f"< 30 s; {base / t:.1f}× faster than the single-model loop"))  # fmt: skip
+        inf = part["inference_ms"]
+        out.append(("BC inference, batch 1", inf["p50"], inf["p99"], "ms", "p99 < 1 ms"))
+    elif name == "controller":
+        for run, stages in part["results"].items():
+            for stage, v in stages.items():
+                if isinstance(v, dict) and "p50" in v:
+                    target = {"frame_to_command": "p99 ≤ 33 ms", "jitter": "p99 ≤ 5 ms"}.get(
+                        stage, ""
+                    )
+                    out.append((f"control loop {run}: {stage}", v["p50"], v["p99"], "ms", target))
+    elif name == "load":
+        for key, v in part.items():
+            if isinstance(v, dict) and "p50" in v and "p99" in v:
+                out.append(
+                    (f"load: {key}", v["p50"], v["p99"], v.get("unit", "ms"), v.get("target", ""))
+                )
+    return out
+
+
+def print_table(results: dict) -> None:
+    print("| figure | median | p99 | unit | target |")
+    print("|---|---|---|---|---|")
+    for name, part in results["parts"].items():
+        try:
+            rows = rows_of(name, part)
+        except (KeyError, TypeError, ZeroDivisionError) as e:
+            print(f"| {name}: figures not in the expected form ({e}) | | | | |")
+            continue
+        for fig, med, p99, unit, target in rows:
+            f = lambda v: "" if v is None else f"{v:.3g}"  # noqa: E731
+            print(f"| {fig} | {f(med)} | {f(p99)} | {unit} | {target} |")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -48,7 +93,8 @@ def main(argv: list[str] | None = None) -> int:
         with tempfile.NamedTemporaryFile(suffix=".json", delete=False) as f:
             out = Path(f.name)
         print(f"## {name} ({script.name})", flush=True)
-        rc = subprocess.run([sys.executable, str(script), "--json", str(out)], cwd=ROOT).returncode
+        cmd = [sys.executable, str(script), *PARTS[name][1:], "--json", str(out)]
+        rc = subprocess.run(cmd, cwd=ROOT).returncode
         if rc != 0:
             print(f"{name}: exit code {rc}")
             status = 1
@@ -57,7 +103,9 @@ def main(argv: list[str] | None = None) -> int:
         out.unlink()
         print()
     args.out.write_text(json.dumps(results, indent=2))
-    print(f"figures written to {args.out}")
+    print("## all benchmarks")
+    print_table(results)
+    print(f"\nfigures written to {args.out}")
     return status
 
 

@@ -42,6 +42,21 @@ def _row(name: str, ms: list[float], target: str = "", unit: str = "ms") -> dict
     }
 
 
+def _login(client, db) -> None:
+    import re
+
+    from app.web.auth import create_user
+
+    create_user(db, "bench", "bench-password-1", "experimenter", actor="bench")
+    token = re.search(r'name="login_csrf" value="([^"]+)"', client.get("/login").text).group(1)
+    r = client.post(
+        "/login",
+        data={"username": "bench", "password": "bench-password-1", "login_csrf": token},
+        follow_redirects=False,
+    )
+    assert r.status_code == 303, r.text
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--data", type=Path, default=DEFAULT_DATA)
@@ -109,6 +124,7 @@ def main(argv: list[str] | None = None) -> int:
             r["throughput_mb_s"] = sizes[-1] / 1e6 / (statistics.median(ms) / 1e3)
             rows.append(r)
         client = TestClient(create_app(Settings(env="test", database_url=url), db))
+        _login(client, db)
         with db.read() as s:
             infos, _ = repo.list_episodes(s, 3)
         for path in (
@@ -119,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
             "/studies/2/results",
             "/studies/3/results",
         ):
-            client.get(path)
+            assert client.get(path, follow_redirects=False).status_code == 200, path
             rows.append(
                 _row(
                     f"page GET {path}",
