@@ -23,6 +23,7 @@ import time
 from typing import Any
 
 from sqlalchemy import func, insert, select
+from sqlalchemy.exc import InterfaceError, OperationalError
 
 from app.domain.study import episode_hash
 from app.storage.db import Database
@@ -57,6 +58,7 @@ class EpisodeRecorder:
         flags: list[str] | None = None,
         flush_interval_s: float = 0.5,
         source: str = CONTROLLER_SOURCE,
+        max_outage_s: float = 60.0,
     ) -> None:
         if flush_interval_s <= 0:
             raise ValueError("flush_interval_s must be > 0")
@@ -72,6 +74,9 @@ class EpisodeRecorder:
         self._error: BaseException | None = None
         self.flushes = 0
         self.stored = 0
+        self.max_outage_s = max_outage_s
+        self.outages = 0  # times the database link dropped during this episode
+        self._outage_since: float | None = None
 
     def start(self) -> int:
         with self.db.write() as s:
@@ -128,12 +133,47 @@ class EpisodeRecorder:
                 last = time.monotonic()
 
     def _flush(self, rows: list[dict[str, Any]]) -> None:
-        with self.db.write() as s:
-            s.execute(insert(Step), [{"episode_id": self.episode_id, **r} for r in rows])
-            n = s.scalar(select(func.count()).where(Step.episode_id == self.episode_id))
-            s.get(Episode, self.episode_id).n_steps = int(n or 0)
+        def write() -> None:
+            with self.db.write() as s:
+                # A retry after a lost commit acknowledgement must not store a step twice.
+                have = set(
+                    s.scalars(
+                        select(Step.t).where(
+                            Step.episode_id == self.episode_id, Step.t.in_([r["t"] for r in rows])
+                        )
+                    )
+                )
+                new = [{"episode_id": self.episode_id, **r} for r in rows if r["t"] not in have]
+                if new:
+                    s.execute(insert(Step), new)
+                n = s.scalar(select(func.count()).where(Step.episode_id == self.episode_id))
+                s.get(Episode, self.episode_id).n_steps = int(n or 0)
+
+        self._with_retry(write)
         self.flushes += 1
         self.stored += len(rows)
+
+    def _with_retry(self, fn) -> None:
+        """Ride out a dropped link to the database server (the controller may run on the
+        robot-side machine): the steps wait in memory, the loop keeps its rate, and the write is
+        retried with back-off for up to ``max_outage_s``."""
+        started = time.monotonic()
+        delay = 0.1
+        while True:
+            try:
+                fn()
+                self._outage_since = None
+                return
+            except (OperationalError, InterfaceError) as exc:
+                if self._outage_since is None:
+                    self._outage_since = time.monotonic()
+                    self.outages += 1
+                if time.monotonic() - started > self.max_outage_s:
+                    raise RecorderError(
+                        f"database unreachable for {self.max_outage_s:.0f} s: {exc}"
+                    ) from exc
+                time.sleep(delay)
+                delay = min(delay * 2, 2.0)
 
     def _drain(self) -> None:
         if self._thread is None:
@@ -147,14 +187,19 @@ class EpisodeRecorder:
     def complete(self) -> str:
         """Flush, then mark the episode complete with its step count and content hash."""
         self._drain()
-        with self.db.write() as s:
-            arrays = episode_arrays(s, self.episode_id)
-            digest = episode_hash({k: arrays[k] for k in STEP_ARRAYS})
-            ep = s.get(Episode, self.episode_id)
-            ep.n_steps = len(arrays["t"])
-            ep.content_hash = digest
-            ep.incomplete = False
-        return digest
+        out: dict[str, str] = {}
+
+        def write() -> None:
+            with self.db.write() as s:
+                arrays = episode_arrays(s, self.episode_id)
+                out["digest"] = episode_hash({k: arrays[k] for k in STEP_ARRAYS})
+                ep = s.get(Episode, self.episode_id)
+                ep.n_steps = len(arrays["t"])
+                ep.content_hash = out["digest"]
+                ep.incomplete = False
+
+        self._with_retry(write)
+        return out["digest"]
 
     def abort(self, reason: str) -> None:
         """Flush and keep the episode incomplete, flagged with ``reason``."""

@@ -16,8 +16,13 @@ API:
 * ``GET /state``: mode, step, episode id, pose ok, joints, loop timing p50/p99, late steps, health.
 * ``GET /live``: Server-Sent Events, one ``data:`` JSON message per ``live_period_s`` (20 Hz by
   default, at least the 10 Hz a live view needs) with the state and the pose skeleton (wrist and
-  elbow). SSE rather than a WebSocket: it needs no extra server package and the view only listens.
+  elbow). SSE rather than a WebSocket: the view only listens.
 * ``GET /``: a minimal live view with the e-stop button.
+* ``GET /camera`` and the WebSocket ``/camera/ws``: the browser camera (``--pose browser``): the
+  page sends JPEG frames, the controller estimates the pose and acks each frame
+  (``browser_camera``). ``/state`` then has ``browser_camera`` (connection, frame counts, age of
+  the newest frame, per-frame latency), and between episodes its ``pose_ok`` and skeleton are the
+  browser pose of now, so the camera can be placed before an episode starts.
 
 Episodes left incomplete by an earlier run (a crash, a kill) are listed in ``/state`` as
 ``leftover_incomplete`` and stay as they are.
@@ -34,10 +39,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from fastapi import FastAPI, HTTPException, Request
+from fastapi import FastAPI, HTTPException, Request, WebSocket
 from fastapi.responses import HTMLResponse, StreamingResponse
 from pydantic import BaseModel, Field
 
+from app.controller import browser_camera
 from app.controller.loop import (
     ControlLoop,
     LoopConfig,
@@ -83,6 +89,8 @@ class Controller:
         clock: Clock | None = None,
         watchdog_s: float = 0.5,
         live_period_s: float = 0.05,
+        browser_max_age_s: float = browser_camera.DEFAULT_MAX_AGE_S,
+        browser_period_s: float = browser_camera.DEFAULT_PERIOD_S,
     ) -> None:
         self.db = db
         self.clock = clock or MonotonicClock()
@@ -96,8 +104,14 @@ class Controller:
             self.performer_robot.connect()
             self.performer_robot.set_stiffness(0.0)
         self._live_pose: PoseInput | None = None
+        self.browser_camera: browser_camera.BrowserCamera | None = None
         if pose in ("camera", "video"):
             self._live_pose = VideoPoseInput(camera if pose == "camera" else str(video))
+        elif pose == "browser":
+            self.browser_camera = browser_camera.BrowserCamera(
+                self.clock, browser_max_age_s, browser_period_s
+            )
+            self._live_pose = self.browser_camera
         self.loop = ControlLoop(self.puppet, None, None, self.clock, LoopConfig())
         self.leftover = leftover_incomplete(db)
         self._thread: threading.Thread | None = None
@@ -232,6 +246,14 @@ class Controller:
 
     def state(self) -> dict[str, Any]:
         s = self.loop.snapshot()
+        if self.browser_camera is not None:
+            s["browser_camera"] = self.browser_camera.status()
+            if not self.running:
+                # No loop step reads the camera now: report the browser pose of now (or none).
+                sample = self.browser_camera.current()
+                ok = sample is not None and sample.ok
+                s["pose_ok"] = ok
+                s["observation"] = sample.observation().tolist() if ok else None
         obs = s.get("observation")
         s.update(
             running=self.running,
@@ -315,6 +337,14 @@ def create_app(controller: Controller) -> FastAPI:
         js = (ROOT / "static" / "controller.js").read_text()
         return html.replace("/*CONTROLLER_JS*/", js)
 
+    @app.get("/camera", response_class=HTMLResponse)
+    def camera_page() -> str:
+        return browser_camera.camera_page()
+
+    @app.websocket("/camera/ws")
+    async def camera_ws(websocket: WebSocket) -> None:
+        await browser_camera.serve_websocket(websocket, controller.browser_camera)
+
     return app
 
 
@@ -330,17 +360,26 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robot", choices=("sim", "naoqi"), default="sim")
     p.add_argument("--robot-url", default=None, help="puppet Pepper, tcp://IP:9559")
     p.add_argument("--performer-url", default=None, help="performer Pepper (naoqi), tcp://IP:9559")
-    p.add_argument("--pose", choices=("replay", "camera", "video"), default="replay")
+    p.add_argument("--pose", choices=("replay", "camera", "video", "browser"), default="replay")
     p.add_argument("--video", default=None, help="video file for --pose video")
     p.add_argument("--camera", type=int, default=0)
     p.add_argument("--watchdog", type=float, default=0.5, help="seconds without input before hold")
+    p.add_argument(
+        "--browser-max-age", type=float, default=browser_camera.DEFAULT_MAX_AGE_S,
+        help="--pose browser: seconds after its frame's arrival that a pose is used",
+    )  # fmt: skip
+    p.add_argument(
+        "--browser-period", type=float, default=browser_camera.DEFAULT_PERIOD_S,
+        help="--pose browser: seconds between the frames the camera page sends",
+    )  # fmt: skip
     args = p.parse_args(argv)
     if args.pose == "video" and not args.video:
         p.error("--pose video needs --video PATH")
     db = Database(get_settings().database_url)
     controller = Controller(
         db, args.robot, args.robot_url, args.performer_url, args.pose, args.video, args.camera,
-        watchdog_s=args.watchdog,
+        watchdog_s=args.watchdog, browser_max_age_s=args.browser_max_age,
+        browser_period_s=args.browser_period,
     )  # fmt: skip
     try:
         uvicorn.run(create_app(controller), host=args.host, port=args.port, log_level="warning")

@@ -12,9 +12,11 @@ from sqlalchemy import select
 from app.domain.study import episode_hash
 from app.storage import audit, repo
 from app.storage.db import Database
-from app.storage.models import Episode
+from app.storage.models import STEP_ARRAYS, Episode
 
-HASHED_FIELDS = ("observation", "human_hand", "joints", "robot_hand", "robot_ori")
+# Every step array; arrays an episode never recorded (None) are left out of the hash, as the
+# importer and the recorder do.
+HASHED_FIELDS = STEP_ARRAYS
 
 
 def verify_database(db: Database) -> list[str]:
@@ -32,7 +34,7 @@ def verify_database(db: Database) -> list[str]:
         for eid in ids:
             ep = s.get(Episode, eid)
             arrays = repo.episode_arrays(s, eid, HASHED_FIELDS)
-            got = episode_hash({k: arrays[k] for k in HASHED_FIELDS if arrays.get(k) is not None})
+            got = episode_hash({k: arrays[k] for k in HASHED_FIELDS})
             if got != ep.content_hash:
                 problems.append(f"episode {eid}: steps do not match its content hash")
             s.expunge_all()

@@ -1,0 +1,113 @@
+"""The controller on another machine: the link to the PostgreSQL server drops for a few
+seconds mid-episode; the steps wait in memory, then sync, nothing lost or doubled."""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import threading
+import time
+
+import pytest
+from sqlalchemy import func, select
+
+from app.controller.recorder import EpisodeRecorder
+from app.storage.models import Participant, Section, Step, Study, StudySession, Trial
+from tests.conftest import _migrated, new_pg_database
+
+
+class CuttableProxy:
+    """A TCP proxy on loopback standing in for the network between the two machines."""
+
+    def __init__(self, target_port: int) -> None:
+        self.target = ("127.0.0.1", target_port)
+        self.listener = socket.socket()
+        self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self.listener.bind(("127.0.0.1", 0))
+        self.listener.listen(16)
+        self.port = self.listener.getsockname()[1]
+        self.up = True
+        self.conns: list[socket.socket] = []
+        self.lock = threading.Lock()
+        threading.Thread(target=self._accept, daemon=True).start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                c, _ = self.listener.accept()
+            except OSError:
+                return
+            if not self.up:
+                c.close()
+                continue
+            u = socket.create_connection(self.target)
+            with self.lock:
+                self.conns += [c, u]
+            for a, b in ((c, u), (u, c)):
+                threading.Thread(target=self._pipe, args=(a, b), daemon=True).start()
+
+    def _pipe(self, a: socket.socket, b: socket.socket) -> None:
+        try:
+            while data := a.recv(65536):
+                b.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for x in (a, b):
+                with contextlib.suppress(OSError):
+                    x.close()
+
+    def cut(self) -> None:
+        self.up = False
+        with self.lock:
+            for c in self.conns:
+                with contextlib.suppress(OSError):
+                    c.shutdown(socket.SHUT_RDWR)
+                c.close()
+            self.conns.clear()
+
+    def restore(self) -> None:
+        self.up = True
+
+
+@pytest.mark.postgres
+def test_recording_survives_a_dropped_database_link(pg_server):
+    url = new_pg_database(pg_server)
+    port = int(url.rsplit(":", 1)[1].split("/")[0])
+    proxy = CuttableProxy(port)
+    direct = _migrated(url)
+    with direct.write() as s:
+        st = Study(name="remote", kind="evaluation", config={})
+        p = Participant(code="P-REMOTE1")
+        s.add_all([st, p])
+        s.flush()
+        sess = StudySession(study_id=st.id, participant_id=p.id, state={})
+        s.add(sess)
+        s.flush()
+        sec = Section(session_id=sess.id, position=1, condition="wizard_of_oz")
+        s.add(sec)
+        s.flush()
+        tr = Trial(section_id=sec.id, position=1)
+        s.add(tr)
+        s.flush()
+        trial_id = tr.id
+    from app.storage.db import Database
+
+    remote = Database(url.replace(f":{port}/", f":{proxy.port}/"))
+    rec = EpisodeRecorder(remote, trial_id, 0.05, flush_interval_s=0.2, max_outage_s=30)
+    eid = rec.start()
+    for t in range(60):
+        if t == 15:
+            proxy.cut()
+        if t == 45:
+            proxy.restore()
+        rec.add({"t": t, "timestamp": t * 0.05, "observation": [float(t)] * 6, "joints": [0.1] * 6})
+        time.sleep(0.05)  # the loop keeps its rate while the link is down (1.5 s of it)
+    rec.complete()
+    with direct.read() as s:
+        ts = list(s.scalars(select(Step.t).where(Step.episode_id == eid).order_by(Step.t)))
+        assert ts == list(range(60))
+        assert s.scalar(select(func.count(Step.id)).where(Step.episode_id == eid)) == 60
+    assert rec.outages >= 1
+    remote.dispose()
+    direct.dispose()
