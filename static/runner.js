@@ -25,7 +25,7 @@ function render(v) {
     `<p><b>Experimenter:</b> ${t.experimenter_instructions}</p><p><b>Participant:</b> ${t.participant_instructions}</p>` : '';
   const k = v.step.kind;
   const show = {consent: k === 'consent', record: ['instructions', 'record'].includes(k), stop: true,
-    open_rating: k === 'rating', continue_after_break: k === 'break', finish: k === 'done' && v.status !== 'completed',
+    open_rating: k === 'rating', open_questionnaire: k === 'done' && v.questionnaires.length > 0 && v.status !== 'completed', continue_after_break: k === 'break', finish: k === 'done' && v.status !== 'completed',
     pause: !['paused', 'done', 'ended'].includes(k), resume: k === 'paused', redo: !!v.redo_target,
     skip: !!t && !['paused', 'ended'].includes(k), end_early: !['ended'].includes(k) && v.status !== 'completed'};
   for (const b of document.querySelectorAll('[data-act]')) b.hidden = !show[b.dataset.act];
@@ -47,6 +47,7 @@ async function act(kind) {
   try {
     if (kind === 'record') { await api('POST', `/api/sessions/${sid}/record`); }
     else if (kind === 'stop') { await api('POST', '/api/controller/stop'); }
+    else if (kind === 'open_questionnaire') { await api('POST', `/api/sessions/${sid}/open-questionnaire`); }
     else if (kind === 'open_rating') { await api('POST', `/api/sessions/${sid}/open-rating`, {episode_id: view.step.episode_id}); }
     else {
       const body = {kind};

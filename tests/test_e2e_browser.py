@@ -327,3 +327,55 @@ def test_a_whole_rbf_session_in_the_browser(stack, browser, imported_db):
     assert errors == []
     pad.close()
     desk.close()
+
+
+@pytest.mark.browser
+def test_questionnaire_on_the_tablet(stack, browser, imported_db):
+    """The end-of-session Godspeed block, one item per screen, each stored once with its scale."""
+    import httpx
+    from sqlalchemy import select
+
+    from app.storage.models import Rating
+
+    # Set the session up over the API (the runner flow is the other test's job).
+    with httpx.Client(base_url=stack) as c:
+        page = c.get("/login")
+        token = page.text.split('name="login_csrf" value="')[1].split('"')[0]
+        c.post(
+            "/login", data={"username": USERNAME, "password": TEST_PASSWORD, "login_csrf": token}
+        )
+        c.headers["X-CSRF-Token"] = c.cookies["csrf_token"]
+        study = c.post(
+            "/api/studies",
+            json={
+                "name": "q",
+                "kind": "evaluation",
+                "config": {"questionnaires": ["godspeed_likeability"]},
+            },
+        ).json()["id"]
+        sid = c.post(f"/api/studies/{study}/participants", json={}).json()["session_id"]
+        tablet_url = c.post(f"/api/sessions/{sid}/tablet").json()["url"]
+        assert c.post(f"/api/sessions/{sid}/open-questionnaire").status_code == 200
+    ctx = browser.new_context(
+        viewport={"width": 390, "height": 844}, is_mobile=True, has_touch=True
+    )
+    errors: list[str] = []
+    tab = ctx.new_page()
+    _collect_errors(tab, errors)
+    tab.goto(tablet_url)
+    for i in range(5):
+        tab.locator("#questionnaire").wait_for(state="visible")
+        sync_api.expect(tab.locator("#q-progress")).to_have_text(f"{i + 1} / 5")
+        if i == 0:
+            sync_api.expect(tab.locator("#q-left")).to_have_text("Dislike")
+            _fits_width(tab)
+            _shot(tab, "tablet-questionnaire")
+        tab.locator(f'.q-choice[data-value="{i + 1}"]').tap()
+    tab.locator("#locked").wait_for(state="visible")
+    with imported_db.read() as s:
+        rows = list(s.scalars(select(Rating).where(Rating.session_id == sid).order_by(Rating.id)))
+    assert [(r.item, r.value, r.scale_min, r.scale_max) for r in rows] == [
+        (f"godspeed_likeability.{i + 1}", i + 1, 1, 5) for i in range(5)
+    ]
+    assert errors == []
+    ctx.close()

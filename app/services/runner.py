@@ -178,6 +178,7 @@ def session_view(db: Database, session_id: int) -> dict[str, Any]:
             "progress": flow.progress(ld.plan, ld.facts),
             "plan": ld.plan.to_dict(),
             "open_rating": (ld.session.state or {}).get("open_rating"),
+            "questionnaires": _config(ld.study).questionnaires,
             "trial_id": ld.trial_ids.get(step.trial.key) if step.trial else None,
             "redo_target": _redo(ld),
         }
