@@ -111,3 +111,55 @@ def test_recording_survives_a_dropped_database_link(pg_server):
     assert rec.outages >= 1
     remote.dispose()
     direct.dispose()
+
+
+@pytest.mark.postgres
+def test_two_lab_machines_share_one_postgres_server(pg_server):
+    """Two app processes' databases (two engines, as on two machines) on one PostgreSQL
+    server, tablets rating on both at once, duplicate submits included: nothing lost or
+    doubled."""
+    from app.services.ratings import submit_rating
+    from app.storage.db import Database
+
+    url = new_pg_database(pg_server)
+    first = _migrated(url)
+    with first.write() as s:
+        st = Study(name="shared", kind="evaluation", config={})
+        s.add(st)
+        s.flush()
+        sessions = []
+        for i in range(4):
+            p = Participant(code=f"P-SHARED{i}")
+            s.add(p)
+            s.flush()
+            sess = StudySession(study_id=st.id, participant_id=p.id, state={})
+            s.add(sess)
+            s.flush()
+            sessions.append(sess.id)
+    second = Database(url)
+    errors: list[BaseException] = []
+
+    def tablet(db, k):
+        try:
+            for i in range(15):
+                rid = f"m{k}-r{i}-shared"
+                for _ in range(2):  # each answer sent twice, once through each machine
+                    submit_rating(db, sessions[k % 4], 1 + i % 5, rid, None, item=f"q{i}")
+                    db = second if db is first else first
+        except BaseException as e:  # noqa: BLE001
+            errors.append(e)
+
+    threads = [
+        threading.Thread(target=tablet, args=(first if k % 2 else second, k)) for k in range(8)
+    ]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    from app.storage.models import Rating
+
+    with first.read() as s:
+        assert s.scalar(select(func.count(Rating.id))) == 8 * 15
+    first.dispose()
+    second.dispose()
