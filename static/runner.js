@@ -29,6 +29,8 @@ function render(v) {
     pause: !['paused', 'done', 'ended'].includes(k), resume: k === 'paused', redo: !!v.redo_target,
     skip: !!t && !['paused', 'ended'].includes(k), end_early: !['ended'].includes(k) && v.status !== 'completed'};
   for (const b of document.querySelectorAll('[data-act]')) b.hidden = !show[b.dataset.act];
+  const link = document.getElementById('tablet-link');
+  if (v.tablet_paired && !link.textContent) link.textContent = 'A tablet is paired with this session (pair again for a new link; the old one stops working).';
   const tbody = document.querySelector('#plan tbody');
   tbody.innerHTML = '';
   for (const s of v.plan.sections) for (const tr of s.trials) {

@@ -189,3 +189,13 @@ def test_runner_refuses_out_of_order_actions(imported_db, client_for):
     # Published studies are read-only.
     r = exp.post("/api/studies/1/participants", json={})
     assert r.status_code == 422 and "read-only" in r.json()["detail"]
+
+
+def test_session_view_says_a_tablet_is_paired(imported_db, client_for):
+    exp = client_for(imported_db)
+    _, sid = _new_session(exp, "evaluation")
+    assert exp.get(f"/api/sessions/{sid}").json()["tablet_paired"] is False
+    exp.post(f"/api/sessions/{sid}/tablet")
+    assert exp.get(f"/api/sessions/{sid}").json()["tablet_paired"] is True
+    exp.delete(f"/api/sessions/{sid}/tablet")
+    assert exp.get(f"/api/sessions/{sid}").json()["tablet_paired"] is False

@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.domain import session_flow as flow
@@ -28,6 +28,7 @@ from app.storage.models import (
     Section,
     Study,
     StudySession,
+    TabletToken,
     Trial,
     utcnow,
 )
@@ -179,6 +180,14 @@ def session_view(db: Database, session_id: int) -> dict[str, Any]:
             "plan": ld.plan.to_dict(),
             "open_rating": (ld.session.state or {}).get("open_rating"),
             "questionnaires": _config(ld.study).questionnaires,
+            # Only the token's hash is stored: a reload can say a tablet is paired, not show
+            # its link again (pairing again issues a new link and revokes the old one).
+            "tablet_paired": s.scalar(
+                select(func.count(TabletToken.id)).where(
+                    TabletToken.session_id == session_id, TabletToken.revoked_at.is_(None)
+                )
+            )
+            > 0,
             "trial_id": ld.trial_ids.get(step.trial.key) if step.trial else None,
             "redo_target": _redo(ld),
         }
