@@ -190,6 +190,7 @@ def test_reproduce_writes_report_and_results(published_dir, tmp_path, capsys):
     m = r["rbf"]["manipulation_check"]["RBF-2"]
     assert set(m) >= {"n", "fraction_in_expected_direction", "median_change"}
     assert isinstance(r["rbf"]["normalisation"], str) and r["bc"] is None
+    assert r["kinematics"]["all_episodes"]["height"]["median"] < 0.005  # stated in test_kinematics
     html = (out / "report.html").read_text()
     assert "HBF selection" in html and "Manipulation check" in html and "<svg" in html
     assert 'href="/static' not in html  # self-contained: opens from disk

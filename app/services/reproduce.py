@@ -14,7 +14,8 @@ from typing import Any
 
 from app.config import ROOT
 from app.services.analyses import AnalysisSettings, evaluation, hbf_selection, rbf_interpreter
-from app.services.importer import import_published
+from app.services.importer import import_dataset
+from app.services.published_reader import read_published
 from app.storage.db import Database, migrate
 
 BcHook = Callable[[Database, dict[str, int], dict[str, Any]], dict[str, Any]]
@@ -62,7 +63,8 @@ def reproduce(
     migrate(url)
     db = Database(url)
     try:
-        summary = import_published(db, data_dir, actor="reproduce")
+        data = read_published(data_dir)
+        summary = import_dataset(db, data, actor="reproduce")
         ids = summary.study_ids
         log(summary.lines()[-1])
         hbf = {"kind": "hbf_collection", **hbf_selection(db, ids["hbf_collection"], settings)}
@@ -150,18 +152,45 @@ def reproduce(
                 "settings": rbf["settings"],
             },
             "bc": bc_results,
+            "kinematics": _kinematics(data),
             "seconds": None,
         }
         results["seconds"] = round(time.perf_counter() - started, 2)
         (out_dir / "results.json").write_text(json.dumps(results, indent=2, allow_nan=False))
-        _write_report(out_dir, data_dir, summary.lines(), hbf, rbf, ev, ev_clean, flags, bc_results)
+        _write_report(
+            out_dir,
+            data_dir,
+            summary.lines(),
+            hbf,
+            rbf,
+            ev,
+            ev_clean,
+            flags,
+            bc_results,
+            results["kinematics"],
+        )
         log(f"wrote {out_dir / 'report.html'} and {out_dir / 'results.json'}")
         return results
     finally:
         db.dispose()
 
 
-def _write_report(out_dir, data_dir, summary_lines, hbf, rbf, ev, ev_clean, flags, bc) -> None:
+def _kinematics(data) -> dict[str, Any]:
+    """The simulator's forward kinematics against the recorded robot hand (DATA-FORMAT.md §3)."""
+    from app.controller.kinematics import fk_check
+
+    return {
+        "all_episodes": fk_check(data),
+        "note": (
+            "FK of expert_actions vs robot_hand_position (heights directly, horizontal "
+            "displacements after the heading correction), metres; orientation in radians"
+        ),
+    }
+
+
+def _write_report(
+    out_dir, data_dir, summary_lines, hbf, rbf, ev, ev_clean, flags, bc, kinematics
+) -> None:
     from app.web.pages import templates
     from app.web.results import charts_for
 
@@ -180,6 +209,7 @@ def _write_report(out_dir, data_dir, summary_lines, hbf, rbf, ev, ev_clean, flag
         policies=("wizard_of_oz", "natural_bc", "guided_bc"),
         sensitivity={"flags": list(flags), "rbf": ev_clean["rbf"], "all": ev["rbf"]},
         bc=bc,
+        kinematics=kinematics,
         query="",
     )
     (out_dir / "report.html").write_text(html)
