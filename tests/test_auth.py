@@ -12,7 +12,13 @@ from app.storage import repo
 from app.storage.models import Rating
 from tests.conftest import TEST_PASSWORD, login
 
-OPEN = {"/login", "/t/{token}", "/api/tablet/{token}/state", "/api/tablet/{token}/ratings"}
+OPEN = {
+    "/login",
+    "/t/{token}",
+    "/api/tablet/{token}/state",
+    "/api/tablet/{token}/ratings",
+    "/api/tablet/{token}/answers",
+}
 
 
 def all_routes(routes, prefix: str = ""):
@@ -130,13 +136,8 @@ def test_tablet_token_is_scoped_to_its_session(imported_db, client_for):
     assert paired["url"].endswith("/t/" + paired["token"]) and "<svg" in paired["qr_svg"]
     tab = client_for(imported_db, role=None)
     tok = paired["token"]
-    assert tab.get(f"/api/tablet/{tok}/state").json() == {
-        "open": False,
-        "episode_id": None,
-        "item": None,
-        "question": None,
-        "anchors": {},
-    }
+    locked = tab.get(f"/api/tablet/{tok}/state").json()
+    assert locked["open"] is False and locked["episode_id"] is None and locked["anchors"] == {}
     # Locked: nothing can be rated before the experimenter opens the rating.
     body = {"value": 4, "client_request_id": "tab-0000001", "episode_id": mine.id}
     assert tab.post(f"/api/tablet/{tok}/ratings", json=body).status_code == 409
