@@ -199,3 +199,26 @@ def test_session_view_says_a_tablet_is_paired(imported_db, client_for):
     assert exp.get(f"/api/sessions/{sid}").json()["tablet_paired"] is True
     exp.delete(f"/api/sessions/{sid}/tablet")
     assert exp.get(f"/api/sessions/{sid}").json()["tablet_paired"] is False
+
+
+def test_exclusions_keep_data_visible_but_out_of_the_analyses(imported_db, client_for):
+    from app.storage import repo
+
+    exp = client_for(imported_db)
+    with imported_db.read() as s:
+        info = repo.list_episodes(s, 3, condition="wizard_of_oz")[0][0]
+    r = exp.post(f"/api/episodes/{info.id}/exclude", json={"reason": "tracker lost the arm"})
+    assert r.json() == {"id": info.id, "excluded": True, "reason": "tracker lost the arm"}
+    assert exp.get(f"/api/episodes/{info.id}").json()["excluded_reason"] == "tracker lost the arm"
+    res = exp.get("/api/studies/3/results").json()
+    assert res["rbf"]["RBF-4"]["wizard_of_oz"]["n"] == 15
+    assert any(x["episode_id"] == info.id for x in res["left_out"])
+    r = exp.post(
+        f"/api/participants/{info.participant_id}/exclude", json={"reason": "withdrew consent"}
+    )
+    assert r.status_code == 200
+    res = exp.get("/api/studies/3/results").json()
+    assert len(res["participants"]) == 15
+    assert exp.post("/api/episodes/999999/exclude", json={"reason": "x"}).json() == {
+        "detail": "episode 999999 not found"
+    }

@@ -83,34 +83,30 @@ def add_participant(
         raise _err(e) from None
 
 
+def _exclude(request: Request, model, row_id: int, reason: str, actor: str) -> dict:
+    """Exclusion keeps the data (visible, flagged with the reason) out of training and stats."""
+    name = model.__tablename__
+    with get_db(request).write() as s:
+        row = s.get(model, row_id)
+        if row is None:
+            raise HTTPException(404, f"{name} {row_id} not found")
+        row.excluded, row.excluded_reason = True, reason
+        audit.record(s, actor, f"{name}_excluded", f"{name}:{row_id}", {"reason": reason})
+    return {"id": row_id, "excluded": True, "reason": reason}
+
+
 @router.post("/api/participants/{participant_id}/exclude", tags=["api"], responses=ERRORS)
 def exclude_participant(
     request: Request, participant_id: int, body: Exclusion, user=Depends(auth.require_user)
 ) -> dict:
-    with get_db(request).write() as s:
-        p = s.get(Participant, participant_id)
-        if p is None:
-            raise HTTPException(404, f"participant {participant_id} not found")
-        p.excluded, p.excluded_reason = True, body.reason
-        audit.record(
-            s, user.username, "participant_excluded", f"participant:{p.id}", {"reason": body.reason}
-        )
-    return {"id": participant_id, "excluded": True, "reason": body.reason}
+    return _exclude(request, Participant, participant_id, body.reason, user.username)
 
 
 @router.post("/api/episodes/{episode_id}/exclude", tags=["api"], responses=ERRORS)
 def exclude_episode(
     request: Request, episode_id: int, body: Exclusion, user=Depends(auth.require_user)
 ) -> dict:
-    with get_db(request).write() as s:
-        ep = s.get(Episode, episode_id)
-        if ep is None:
-            raise HTTPException(404, f"episode {episode_id} not found")
-        ep.excluded, ep.excluded_reason = True, body.reason
-        audit.record(
-            s, user.username, "episode_excluded", f"episode:{ep.id}", {"reason": body.reason}
-        )
-    return {"id": episode_id, "excluded": True, "reason": body.reason}
+    return _exclude(request, Episode, episode_id, body.reason, user.username)
 
 
 @router.get("/api/sessions/{session_id}", tags=["api"], responses=ERRORS)
