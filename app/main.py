@@ -10,7 +10,7 @@ from fastapi.staticfiles import StaticFiles
 
 from app.config import ROOT, Settings, get_settings
 from app.storage.db import Database
-from app.web import account, admin, api, auth, bc, errors, pages, results, runner, tablet
+from app.web import account, admin, api, auth, bc, errors, pages, results, runner, tablet, uploads
 
 CSP = (
     "default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data:; "
@@ -55,6 +55,7 @@ def create_app(settings: Settings | None = None, db: Database | None = None) -> 
     application.include_router(api.router, dependencies=logged_in)
     application.include_router(results.router, dependencies=logged_in)
     application.include_router(bc.router, dependencies=logged_in)
+    application.include_router(uploads.router, dependencies=logged_in)
     application.include_router(runner.router, dependencies=logged_in)
     application.include_router(pages.router, dependencies=logged_in)
     application.mount("/static", StaticFiles(directory=str(ROOT / "static")), name="static")

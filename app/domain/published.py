@@ -41,6 +41,14 @@ MODE_CODE_TO_NAME = {0: "normal", 1: "diversion"}
 MODE_NAME_TO_CODE = {v: k for k, v in MODE_CODE_TO_NAME.items()}
 
 _SPLIT = re.compile(r"[\s,]+")
+# Python's float() and int() also take "1_000" and non-ASCII digits such as "١٢"; the
+# published files are plain ASCII decimal numbers, so anything else is refused as not a number.
+_FLOAT = re.compile(
+    r"[+-]?(?:(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?|inf|infinity|nan)", re.I
+)
+_INT = re.compile(r"[+-]?[0-9]+")
+_MARKER = re.compile(r"\+?inf(?:inity)?", re.I)
+_INF_TEXT = re.compile(r"[+-]?inf(?:inity)?", re.I)
 
 
 class FormatError(ValueError):
@@ -68,8 +76,9 @@ def parse_recording(text: str, ncols: int, steps: int, name: str = "<file>") -> 
     """Split a recording file into episodes of ``steps`` rows of ``ncols`` numbers.
 
     Raises FormatError naming the line and the problem on any deviation: a wrong column
-    count, a value that is not a number, NaN, a data row before the first ``inf`` marker,
-    or an episode that is not exactly ``steps`` rows long.
+    count, a value that is not a plain ASCII decimal number, NaN or inf inside a data row, a
+    value beyond the float range, a data row before the first ``inf`` marker, or an episode
+    that is not exactly ``steps`` rows long.
     """
     crlf = "\r\n" in text
     final_newline = text.endswith("\n")
@@ -88,18 +97,22 @@ def parse_recording(text: str, ncols: int, steps: int, name: str = "<file>") -> 
             raise FormatError(
                 f"{name}: line {lineno}: expected {ncols} columns, found {len(cells)}"
             )
-        try:
-            values = [float(c) for c in cells]
-        except ValueError:
-            raise FormatError(f"{name}: line {lineno}: not a number in {line[:60]!r}") from None
-        infs = [math.isinf(v) for v in values]
-        if all(infs):
+        if not all(_FLOAT.fullmatch(c) for c in cells):
+            raise FormatError(f"{name}: line {lineno}: not a number in {line[:60]!r}")
+        # The marker row is written as ``inf``; a number too large for a float (1e400) also
+        # reads as inf but is a data value out of range, never a marker.
+        if all(_MARKER.fullmatch(c) for c in cells):
             if current is not None:
                 _close(episodes, current, steps, name, lineno)
             current = []
             continue
-        if any(infs) or any(math.isnan(v) for v in values):
+        values = [float(c) for c in cells]
+        if any(math.isnan(v) for v in values) or any(_INF_TEXT.fullmatch(c) for c in cells):
             raise FormatError(f"{name}: line {lineno}: inf or NaN inside a data row")
+        if any(math.isinf(v) for v in values):
+            raise FormatError(
+                f"{name}: line {lineno}: a value beyond the float range in {line[:60]!r}"
+            )
         if current is None:
             raise FormatError(f"{name}: line {lineno}: data before the first inf marker row")
         current.append(values)
@@ -145,10 +158,9 @@ def parse_int_table(text: str, ncols: int, name: str = "<file>") -> list[list[in
             raise FormatError(
                 f"{name}: line {lineno}: expected {ncols} columns, found {len(cells)}"
             )
-        try:
-            rows.append([int(c) for c in cells])
-        except ValueError:
-            raise FormatError(f"{name}: line {lineno}: not an integer in {line[:60]!r}") from None
+        if not all(_INT.fullmatch(c) and len(c) <= 18 for c in cells):
+            raise FormatError(f"{name}: line {lineno}: not an integer in {line[:60]!r}")
+        rows.append([int(c) for c in cells])
     if not rows:
         raise FormatError(f"{name}: empty order list")
     return rows

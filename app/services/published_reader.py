@@ -16,8 +16,11 @@ from app.domain import published as fmt
 
 STEPS = 60
 N_FACTORS = 6
-_SUBJECT = re.compile(r"^subject_(\d+)$")
-_FACTOR = re.compile(r"^factor_(\d+)$")
+# Subjects count from 1 and factors from 0, without leading zeros: "subject_01" beside
+# "subject_1" (or "subject_0", which would pick the last order row) is refused, not merged.
+_SUBJECT = re.compile(r"^subject_([1-9][0-9]*)$")
+_SUBJECT_LIKE = re.compile(r"^subject_", re.I)
+_FACTOR = re.compile(r"^factor_(0|[1-9][0-9]*)$")
 
 
 @dataclass
@@ -50,11 +53,11 @@ class PublishedDataError(ValueError):
     """The folder does not hold the published layout; message names the path and problem."""
 
 
-def _read_text(path: Path) -> str:
+def _read_text(path: Path, name: str) -> str:
     try:
         return path.read_bytes().decode("utf-8")
     except UnicodeDecodeError as e:
-        raise PublishedDataError(f"{path}: not UTF-8 text (byte {e.start})") from None
+        raise PublishedDataError(f"{name}: not UTF-8 text (byte {e.start})") from None
 
 
 def read_folder(folder: Path, root: Path, steps: int = STEPS) -> tuple[list[dict], list[str]]:
@@ -68,7 +71,7 @@ def read_folder(folder: Path, root: Path, steps: int = STEPS) -> tuple[list[dict
             raise PublishedDataError(f"{rel}/{name}: missing")
         try:
             parsed[fieldname] = fmt.parse_recording(
-                _read_text(path), ncols, steps, f"{rel}/{name}"
+                _read_text(path, f"{rel}/{name}"), ncols, steps, f"{rel}/{name}"
             ).episodes
         except fmt.FormatError as e:
             raise PublishedDataError(str(e)) from None
@@ -82,16 +85,21 @@ def read_folder(folder: Path, root: Path, steps: int = STEPS) -> tuple[list[dict
     return [{k: parsed[k][i] for k in parsed} for i in range(n)], warnings
 
 
-def _subjects(folder: Path) -> list[tuple[int, Path]]:
+def _subjects(folder: Path, root: Path) -> list[tuple[int, Path]]:
+    rel = folder.relative_to(root).as_posix()
     if not folder.is_dir():
-        raise PublishedDataError(f"{folder}: missing folder")
+        raise PublishedDataError(f"{rel}: missing folder")
     out = []
     for p in folder.iterdir():
         m = _SUBJECT.match(p.name)
         if p.is_dir() and m:
             out.append((int(m.group(1)), p))
+        elif p.is_dir() and _SUBJECT_LIKE.match(p.name):
+            raise PublishedDataError(
+                f"{rel}/{p.name}: unexpected folder (subjects are subject_1, subject_2, ...)"
+            )
     if not out:
-        raise PublishedDataError(f"{folder}: no subject_N folders")
+        raise PublishedDataError(f"{rel}: no subject_N folders")
     return sorted(out)
 
 
@@ -113,7 +121,7 @@ def read_published(data_dir: Path | str, steps: int = STEPS) -> PublishedDataset
         ("random_collect", "natural", 1),
         ("guided_collect", "guided", 2),
     ):
-        for subject, folder in _subjects(hf / sub_folder):
+        for subject, folder in _subjects(hf / sub_folder, root):
             for i, arrays in enumerate(add(folder)):
                 episodes.append(
                     PublishedEpisode(
@@ -136,7 +144,7 @@ def read_published(data_dir: Path | str, steps: int = STEPS) -> PublishedDataset
         fmt.validate_orders(factor_orders, mode_orders, N_FACTORS)
     except fmt.FormatError as e:
         raise PublishedDataError(f"{rf.name}/{e}") from None
-    for subject, sfolder in _subjects(rf):
+    for subject, sfolder in _subjects(rf, root):
         if subject > len(factor_orders) or subject > len(mode_orders):
             raise PublishedDataError(f"{rf.name}: no order row for subject_{subject}")
         forder = factor_orders[subject - 1]
@@ -172,7 +180,14 @@ def read_published(data_dir: Path | str, steps: int = STEPS) -> PublishedDataset
     # Evaluation: one episode per section; baseline_orders gives the section order.
     ev = root / fmt.EVALUATION
     baseline_orders = _orders(ev / "baseline_orders_list.csv", 3)
-    for subject, sfolder in _subjects(ev):
+    # Every row, like the factor and mode orders: a broken row is a broken file even when its
+    # subject's folder is not part of this copy.
+    for i, row in enumerate(baseline_orders, start=1):
+        if sorted(row) != sorted(fmt.BASELINE_CODE_TO_CONDITION):
+            raise PublishedDataError(
+                f"{ev.name}/baseline_orders_list.csv: row {i} is not a permutation of 0,1,2"
+            )
+    for subject, sfolder in _subjects(ev, root):
         if subject > len(baseline_orders):
             raise PublishedDataError(f"{ev.name}: no order row for subject_{subject}")
         order = [fmt.BASELINE_CODE_TO_CONDITION.get(c) for c in baseline_orders[subject - 1]]
@@ -211,6 +226,7 @@ def _orders(path: Path, ncols: int) -> list[list[int]]:
     if not path.is_file():
         raise PublishedDataError(f"{path.parent.name}/{path.name}: missing")
     try:
-        return fmt.parse_int_table(_read_text(path), ncols, f"{path.parent.name}/{path.name}")
+        name = f"{path.parent.name}/{path.name}"
+        return fmt.parse_int_table(_read_text(path, name), ncols, name)
     except fmt.FormatError as e:
         raise PublishedDataError(str(e)) from None

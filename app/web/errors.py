@@ -1,20 +1,56 @@
-"""Errors as JSON with a precise ``detail`` string (and the field-level list beside it)."""
+"""Errors as JSON with a precise ``detail`` string (and the field-level list beside it).
+
+The OpenAPI schema states every status the app answers with: FastAPI's own 422 entry
+describes ``detail`` as a list, which is not what this app sends, so ``install`` replaces it
+with ``ValidationErrorOut``, and adds 401/403 to every operation behind the login.
+"""
 
 from __future__ import annotations
 
+import json
+import re
+from typing import Any
+
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
-from pydantic import BaseModel
+from fastapi.routing import APIRoute
+from pydantic import BaseModel, Field
+from sqlalchemy.exc import DataError
 
 
 class ErrorOut(BaseModel):
     detail: str
 
 
+class FieldError(BaseModel):
+    loc: list[str | int]
+    msg: str
+    type: str | None = None
+    input: str | None = Field(None, description="repr of the rejected value, cut to 80 chars")
+
+
 class ValidationErrorOut(BaseModel):
-    detail: str
-    errors: list[dict]
+    detail: str = Field(description="every problem in one line: 'field: message (got value)'")
+    errors: list[FieldError] = Field(
+        default_factory=list,
+        description="one item per field; absent when the check was not on a single field",
+    )
+
+
+NOT_FOUND: dict[int | str, dict[str, Any]] = {404: {"model": ErrorOut, "description": "not found"}}
+CONFLICT: dict[int | str, dict[str, Any]] = {409: {"model": ErrorOut, "description": "conflict"}}
+INVALID: dict[int | str, dict[str, Any]] = {
+    422: {"model": ValidationErrorOut, "description": "the request is not valid"}
+}
+TOO_LARGE: dict[int | str, dict[str, Any]] = {
+    413: {"model": ErrorOut, "description": "the request body is too large"}
+}
+AUTH: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorOut, "description": "not logged in"},
+    403: {"model": ErrorOut, "description": "CSRF token missing or wrong, or role not allowed"},
+}
 
 
 def _loc(loc: tuple) -> str:
@@ -22,6 +58,23 @@ def _loc(loc: tuple) -> str:
 
 
 def install(app: FastAPI) -> None:
+    app.openapi = lambda: document(app)  # type: ignore[method-assign]
+
+    @app.exception_handler(OverflowError)
+    @app.exception_handler(DataError)
+    async def _out_of_range(_request: Request, exc: Exception) -> JSONResponse:
+        # An id or count past the 64-bit column range (SQLite's driver raises OverflowError,
+        # PostgreSQL a DataError) names nothing that can exist: the request is invalid.
+        text = str(getattr(exc, "orig", exc))
+        if isinstance(exc, OverflowError) and "SQLite INTEGER" not in text:
+            raise exc
+        if isinstance(exc, DataError) and "out of range" not in text:
+            raise exc
+        return JSONResponse(
+            status_code=422,
+            content={"detail": f"a number is outside the range the database can store: {text}"},
+        )
+
     @app.exception_handler(RequestValidationError)
     async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
         errors = []
@@ -36,3 +89,88 @@ def install(app: FastAPI) -> None:
             for e in errors
         )
         return JSONResponse(status_code=422, content={"detail": detail, "errors": errors})
+
+
+def _api_routes(app: FastAPI) -> list[Any]:
+    """The operations with their effective dependencies (those of include_router too)."""
+    from fastapi import routing
+
+    iter_contexts = getattr(routing, "iter_route_contexts", None)
+    if iter_contexts is None:  # FastAPI before included routers were kept lazily
+        return [r for r in app.routes if isinstance(r, APIRoute)]
+    return [c for c in iter_contexts(app.routes) if isinstance(c.original_route, APIRoute)]
+
+
+def _needs_login(route: Any) -> bool:
+    from app.web import auth
+
+    guards = {auth.require_user, auth.require_admin}
+    stack = [route.dependant]
+    while stack:
+        d = stack.pop()
+        if d.call in guards:
+            return True
+        stack.extend(d.dependencies)
+    return False
+
+
+_REF = re.compile(r"#/components/schemas/([A-Za-z0-9_.-]+)")
+
+
+def _ref(name: str) -> dict[str, str]:
+    return {"$ref": f"#/components/schemas/{name}"}
+
+
+def _error(description: str) -> dict[str, Any]:
+    return {
+        "description": description,
+        "content": {"application/json": {"schema": _ref("ErrorOut")}},
+    }
+
+
+def document(app: FastAPI) -> dict[str, Any]:
+    """The OpenAPI schema with the error answers this app really gives."""
+    if app.openapi_schema:
+        return app.openapi_schema
+    schema = get_openapi(
+        title=app.title,
+        version=app.version,
+        description=app.description,
+        routes=app.routes,
+    )
+    schemas = schema.setdefault("components", {}).setdefault("schemas", {})
+    for model in (ErrorOut, ValidationErrorOut):
+        js = model.model_json_schema(ref_template="#/components/schemas/{model}")
+        for name, sub in js.pop("$defs", {}).items():
+            schemas.setdefault(name, sub)
+        schemas.setdefault(model.__name__, js)
+    guarded = {
+        (route.path_format, method.lower())
+        for route in _api_routes(app)
+        if route.include_in_schema and _needs_login(route)
+        for method in route.methods
+    }
+    for path, ops in schema.get("paths", {}).items():
+        for method, op in ops.items():
+            responses = op.setdefault("responses", {})
+            default_422 = responses.get("422", {}).get("content", {}).get("application/json", {})
+            if default_422.get("schema") == _ref("HTTPValidationError"):
+                responses["422"] = {
+                    "description": "the request is not valid",
+                    "content": {"application/json": {"schema": _ref("ValidationErrorOut")}},
+                }
+            # FastAPI answers 400 for a body it cannot decode (not JSON, not UTF-8).
+            if "requestBody" in op:
+                responses.setdefault("400", _error("the body could not be parsed"))
+            if any(p.get("in") == "path" for p in op.get("parameters", [])):
+                responses.setdefault("404", _error("not found"))
+            if (path, method) in guarded:
+                for code, spec in AUTH.items():
+                    responses.setdefault(str(code), _error(spec["description"]))
+    # FastAPI's own validation models are left unused by the replacement above.
+    for name in ("HTTPValidationError", "ValidationError"):
+        in_use = set(_REF.findall(json.dumps({"p": schema["paths"], "c": schemas})))
+        if name not in in_use:
+            schemas.pop(name, None)
+    app.openapi_schema = schema
+    return schema

@@ -33,6 +33,9 @@ def analysis_settings(
 ) -> AnalysisSettings:
     if selection == "fixed" and n_rep is None:
         raise HTTPException(422, "n_rep: required when selection is 'fixed'")
+    if selection == "largest_gap" and n_rep is not None:
+        # largest_gap chooses the count itself; accepting n_rep here made the analysis raise (500).
+        raise HTTPException(422, "n_rep: only with selection 'fixed' (largest_gap chooses it)")
     return AnalysisSettings(
         k=k,
         t=t,
