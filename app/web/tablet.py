@@ -55,7 +55,7 @@ LikertValue = Annotated[int, Field(strict=True, ge=1, le=5)]
 class TabletRating(BaseModel):
     value: LikertValue
     client_request_id: str = Field(min_length=8, max_length=64, pattern=r"^[A-Za-z0-9_-]+$")
-    episode_id: int
+    episode_id: int = Field(strict=True)
 
 
 def _open_rating(db, session_id: int) -> dict | None:
@@ -209,7 +209,7 @@ def tablet_answer(request: Request, token: str, body: TabletAnswer):
 
 
 class OpenRating(BaseModel):
-    episode_id: int
+    episode_id: int = Field(strict=True)
     item: str = Field("performance", min_length=1, max_length=80)
 
 
@@ -259,7 +259,10 @@ def open_questionnaire(request: Request, session_id: int, user=Depends(auth.requ
     return {"open_questionnaire": blocks}
 
 
-@experimenter.post("/api/sessions/{session_id}/open-rating")
+@experimenter.post(
+    "/api/sessions/{session_id}/open-rating",
+    responses={404: {"model": ErrorOut}, 422: {"model": ErrorOut}},
+)
 def open_rating(
     request: Request, session_id: int, body: OpenRating, user=Depends(auth.require_user)
 ) -> dict:
