@@ -144,7 +144,7 @@ def test_two_lab_machines_share_one_postgres_server(pg_server):
             for i in range(15):
                 rid = f"m{k}-r{i}-shared"
                 for _ in range(2):  # each answer sent twice, once through each machine
-                    submit_rating(db, sessions[k % 4], 1 + i % 5, rid, None, item=f"q{i}")
+                    submit_rating(db, sessions[k % 4], 1 + i % 5, rid, None, item=f"q{k}-{i}")
                     db = second if db is first else first
         except BaseException as e:  # noqa: BLE001
             errors.append(e)

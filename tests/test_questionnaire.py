@@ -73,3 +73,23 @@ def test_unknown_block_is_refused_at_study_creation(imported_db, client_for):
 def test_blocks_have_five_point_items(block):
     b = BLOCKS[block]
     assert (b.scale_min, b.scale_max) == (1, 5) and len(b.items) == 5
+
+
+def test_an_episode_is_rated_once_per_item(imported_db, client_for):
+    """A late second 'open rating' click cannot let a participant rate the same run twice."""
+    from app.storage import repo
+
+    exp = client_for(imported_db)
+    tab = client_for(imported_db, role=None)
+    with imported_db.read() as s:
+        info = repo.list_episodes(s, 3)[0][0]
+    tok = exp.post(f"/api/sessions/{info.session_id}/tablet").json()["token"]
+    exp.post(f"/api/sessions/{info.session_id}/open-rating", json={"episode_id": info.id})
+    body = {"value": 3, "client_request_id": "once-0000001", "episode_id": info.id}
+    assert tab.post(f"/api/tablet/{tok}/ratings", json=body).status_code == 201
+    again = exp.post(f"/api/sessions/{info.session_id}/open-rating", json={"episode_id": info.id})
+    assert again.status_code == 409 and "already rated" in again.json()["detail"]
+    from app.services.ratings import RatingError, submit_rating
+
+    with pytest.raises(RatingError, match="already has an answer"):
+        submit_rating(imported_db, info.session_id, 4, "once-0000002", info.id)

@@ -97,6 +97,18 @@ def submit_rating(
                         raise RatingError(
                             422, f"episode {episode_id} does not belong to session {session_id}"
                         )
+                earlier = s.scalar(
+                    select(Rating.id).where(
+                        Rating.session_id == session_id,
+                        Rating.episode_id.is_(None)
+                        if episode_id is None
+                        else Rating.episode_id == episode_id,
+                        Rating.item == item,
+                    )
+                )
+                if earlier is not None:
+                    what = f"episode {episode_id}" if episode_id is not None else "this session"
+                    raise RatingError(409, f"{what} already has an answer for {item!r}")
                 r = Rating(
                     session_id=session_id,
                     episode_id=episode_id,

@@ -7,12 +7,13 @@ import json
 from datetime import UTC, datetime
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import select, text
 from sqlalchemy.orm import Session
 
 from app.storage.models import AuditEvent, utcnow
 
 GENESIS = "0" * 64
+AUDIT_LOCK_KEY = 0x6175646974  # "audit"
 
 
 def as_utc(at: datetime) -> datetime:
@@ -35,7 +36,14 @@ def event_hash(
 def record(
     s: Session, actor: str, action: str, target: str | None = None, details: Any = None
 ) -> AuditEvent:
-    """Append an event inside the caller's write transaction (the write lock orders the chain)."""
+    """Append an event inside the caller's write transaction.
+
+    On SQLite the single write lock orders the chain. PostgreSQL lets writers overlap, so a
+    transaction-scoped advisory lock makes "read the last event, append after it" atomic;
+    otherwise two transactions could both chain onto the same event.
+    """
+    if s.get_bind().dialect.name == "postgresql":
+        s.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": AUDIT_LOCK_KEY})
     last = s.scalar(select(AuditEvent).order_by(AuditEvent.id.desc()).limit(1))
     prev = last.hash if last else GENESIS
     # Microseconds are dropped: some backends store fewer, and the hash must survive a reload.

@@ -261,7 +261,7 @@ def open_questionnaire(request: Request, session_id: int, user=Depends(auth.requ
 
 @experimenter.post(
     "/api/sessions/{session_id}/open-rating",
-    responses={404: {"model": ErrorOut}, 422: {"model": ErrorOut}},
+    responses={404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 422: {"model": ErrorOut}},
 )
 def open_rating(
     request: Request, session_id: int, body: OpenRating, user=Depends(auth.require_user)
@@ -277,6 +277,19 @@ def open_rating(
             422, f"episode {body.episode_id} does not belong to session {session_id}"
         )
     with db.write() as s:
+        rated = s.scalar(
+            select(Rating.id).where(
+                Rating.session_id == session_id,
+                Rating.episode_id == body.episode_id,
+                Rating.item == body.item,
+            )
+        )
+        if rated is not None:
+            raise HTTPException(
+                409,
+                f"episode {body.episode_id} is already rated for {body.item!r}: "
+                "redo the trial to rate again",
+            )
         sess = s.get(StudySession, session_id)
         sess.state = {**(sess.state or {}), "open_rating": body.model_dump()}
         audit.record(s, user.username, "rating_opened", f"session:{session_id}", body.model_dump())
