@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+import json
 import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from sqlalchemy import Select, func, select
+from sqlalchemy import Select, String, func, select, type_coerce
 from sqlalchemy.orm import Session
 
 from app.storage.models import (
@@ -138,22 +139,45 @@ def episode_arrays(
     s: Session, episode_id: int, fields: Sequence[str] = STEP_ARRAYS
 ) -> dict[str, np.ndarray | None]:
     """The step arrays of one episode, (n_steps, dim) float64; None where never recorded."""
-    return steps_to_arrays(
-        list(s.scalars(select(Step).where(Step.episode_id == episode_id).order_by(Step.t))), fields
-    )
+    return load_step_arrays(s, [episode_id], fields)[episode_id]
 
 
-def steps_to_arrays(steps: list[Step], fields: Sequence[str] = STEP_ARRAYS) -> dict:
-    out: dict[str, np.ndarray | None] = {}
-    for f in fields:
-        vals = [getattr(st, f) for st in steps]
-        out[f] = None if not vals or any(v is None for v in vals) else np.asarray(vals, float)
-    out["t"] = np.asarray([st.t for st in steps], dtype=int)
-    out["timestamp"] = (
-        np.asarray([st.timestamp for st in steps], float)
-        if steps and all(st.timestamp is not None for st in steps)
-        else None
+def load_step_arrays(
+    s: Session, episode_ids: Sequence[int], fields: Sequence[str] = STEP_ARRAYS
+) -> dict[int, dict[str, np.ndarray | None]]:
+    """Step arrays of several episodes in one query.
+
+    The JSON cells are fetched as text (no ORM objects, no JSON decoding per cell) and each
+    field of an episode is decoded with one ``json.loads`` of the joined cells: the analyses
+    read tens of thousands of cells, and per-cell decoding dominated their time. PostgreSQL's
+    driver may hand back decoded lists instead; both are handled.
+    """
+    cols = [type_coerce(getattr(Step, f), String) for f in fields]
+    rows: dict[int, list] = {eid: [] for eid in episode_ids}
+    q = (
+        select(Step.episode_id, Step.t, Step.timestamp, *cols)
+        .where(Step.episode_id.in_(list(episode_ids)))
+        .order_by(Step.episode_id, Step.t)
     )
+    for row in s.execute(q):
+        rows[row[0]].append(row)
+    out: dict[int, dict[str, np.ndarray | None]] = {}
+    for eid, rs in rows.items():
+        arrays: dict[str, np.ndarray | None] = {}
+        for j, f in enumerate(fields, start=3):
+            cells = [r[j] for r in rs]
+            if not cells or any(c is None for c in cells):
+                arrays[f] = None
+            elif isinstance(cells[0], str):
+                arrays[f] = np.asarray(json.loads("[" + ",".join(cells) + "]"), float)
+            else:
+                arrays[f] = np.asarray(cells, float)
+        arrays["t"] = np.asarray([r[1] for r in rs], dtype=int)
+        ts = [r[2] for r in rs]
+        arrays["timestamp"] = (
+            np.asarray(ts, float) if ts and all(v is not None for v in ts) else None
+        )
+        out[eid] = arrays
     return out
 
 
@@ -164,15 +188,9 @@ def iter_study_episodes(
     infos, _ = list_episodes(s, study_id=study_id)
     for i in range(0, len(infos), batch):
         chunk = infos[i : i + batch]
-        ids = [x.id for x in chunk]
-        by_ep: dict[int, list[Step]] = {x: [] for x in ids}
-        for st in s.scalars(
-            select(Step).where(Step.episode_id.in_(ids)).order_by(Step.episode_id, Step.t)
-        ):
-            by_ep[st.episode_id].append(st)
+        arrays = load_step_arrays(s, [x.id for x in chunk])
         for info in chunk:
-            yield info, steps_to_arrays(by_ep[info.id])
-        s.expunge_all()
+            yield info, arrays[info.id]
 
 
 def study_counts(s: Session) -> list[dict]:
