@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+import threading
 from urllib.parse import quote
 
 from fastapi import Depends, FastAPI, Request
@@ -18,6 +20,21 @@ CSP = (
 )
 
 
+def warm_results(db: Database) -> None:
+    from sqlalchemy import select
+
+    from app.services.analyses import study_results
+    from app.storage.models import Study
+
+    try:
+        with db.read() as s:
+            ids = list(s.scalars(select(Study.id)))
+        for sid in ids:
+            study_results(db, sid)
+    except Exception:  # noqa: BLE001 - a warm-up failure only costs the first visit its speed
+        logging.getLogger(__name__).exception("warming the results cache failed")
+
+
 def create_app(settings: Settings | None = None, db: Database | None = None) -> FastAPI:
     settings = settings or get_settings()
     application = FastAPI(
@@ -28,6 +45,14 @@ def create_app(settings: Settings | None = None, db: Database | None = None) -> 
     application.state.settings = settings
     application.state.db = db or Database(settings.database_url, settings.sqlite_busy_timeout_ms)
     application.state.login_limiter = auth.LoginLimiter()
+
+    @application.on_event("startup")
+    def _warm_results() -> None:
+        # The results pages are cached per database state; computing them once at start-up
+        # keeps even the first visit fast (tests start many apps and skip this).
+        if settings.env != "test":
+            threading.Thread(target=warm_results, args=(application.state.db,), daemon=True).start()
+
     errors.install(application)
 
     @application.middleware("http")
