@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from contextlib import asynccontextmanager
 from urllib.parse import quote
 
 from fastapi import Depends, FastAPI, Request
@@ -37,7 +38,17 @@ def warm_results(db: Database) -> None:
 
 def create_app(settings: Settings | None = None, db: Database | None = None) -> FastAPI:
     settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app_: FastAPI):
+        # The results pages are cached per database state; computing them once at start-up
+        # keeps even the first visit fast (tests start many apps and skip this).
+        if settings.env != "test":
+            threading.Thread(target=warm_results, args=(app_.state.db,), daemon=True).start()
+        yield
+
     application = FastAPI(
+        lifespan=lifespan,
         title="Process-oriented imitation learning lab",
         version="0.1.0",
         description="Studies, demonstrations, ratings and analyses for HRI imitation learning.",
