@@ -57,13 +57,6 @@ def create_app(settings: Settings | None = None, db: Database | None = None) -> 
     application.state.db = db or Database(settings.database_url, settings.sqlite_busy_timeout_ms)
     application.state.login_limiter = auth.LoginLimiter()
 
-    @application.on_event("startup")
-    def _warm_results() -> None:
-        # The results pages are cached per database state; computing them once at start-up
-        # keeps even the first visit fast (tests start many apps and skip this).
-        if settings.env != "test":
-            threading.Thread(target=warm_results, args=(application.state.db,), daemon=True).start()
-
     errors.install(application)
 
     @application.middleware("http")
