@@ -91,33 +91,28 @@ def test_bot_walks_an_rbf_session_and_the_results_show_it(imported_db, client_fo
     with start_controller(imported_db.url) as ctl:
         exp.app.state.settings.controller_url = ctl
         study, sid = _new_session(exp, "rbf_interpretation")
-        done = _walk(exp, tablet, sid, max_trials=2, tap_twice=True)
-    assert done == 2
+        done = _walk(exp, tablet, sid, tap_twice=True)
+    assert done == 12  # six RBFs, a normal and a diversion run each
     with imported_db.read() as s:
         eps = list(s.scalars(select(Episode).where(Episode.study_id == study)))
-        assert len(eps) == 2 and all(not e.incomplete and e.n_steps == 60 for e in eps)
-        assert s.scalar(select(func.count(Rating.id)).where(Rating.session_id == sid)) == 2
+        assert len(eps) == 12 and all(not e.incomplete and e.n_steps == 60 for e in eps)
+        assert s.scalar(select(func.count(Rating.id)).where(Rating.session_id == sid)) == 12
         assert s.scalar(select(func.count(Demographics.participant_id))) == 1
     res = exp.get(f"/api/studies/{study}/results").json()
-    assert res["n_ratings"] == 2
-    conds = [
-        t["condition"]
-        for sec in exp.get(f"/api/sessions/{sid}").json()["plan"]["sections"]
-        for t in sec["trials"]
-    ]
-    first_rbf = conds[0].split(":")[1]
-    assert res["rbfs"][first_rbf]["likert"]["n"] == 1 or res["rbfs"][first_rbf]["likert"]["n"] == 0
+    assert res["n_ratings"] == 12
+    assert all(v["likert"]["n"] == 1 for v in res["rbfs"].values())
     overview = exp.get(f"/api/studies/{study}/overview").json()
-    assert overview["participants"][0]["done"] == 2 and overview["health"]["missing_ratings"] == []
+    assert overview["participants"][0]["done"] == 12 and overview["health"]["missing_ratings"] == []
     page = exp.get(f"/studies/{study}")
     assert "Counterbalancing" in page.text and "Data health" in page.text
 
 
 @pytest.mark.slow
-def test_bots_walk_hbf_and_evaluation_sessions_to_the_end(imported_db, client_for):
+def test_bots_walk_hbf_and_evaluation_sessions_to_the_end(imported_db, client_for, tmp_path):
+    from app.services import bc_jobs
+
     exp = client_for(imported_db)
     tablet = client_for(imported_db, role=None)
-    models = exp.get("/api/bc/models").json()
     with start_controller(imported_db.url) as ctl:
         exp.app.state.settings.controller_url = ctl
         _, sid = _new_session(exp, "hbf_collection")
@@ -126,13 +121,27 @@ def test_bots_walk_hbf_and_evaluation_sessions_to_the_end(imported_db, client_fo
             exp.post(f"/api/sessions/{sid}/actions", json={"kind": "finish"}).json()["status"]
             == "completed"
         )
-        # Evaluation with BC sections needs models: without them the runner says so.
+        # Evaluation: its BC sections need models; without them the runner says so.
         _, sid2 = _new_session(exp, "evaluation")
         exp.post(f"/api/sessions/{sid2}/actions", json={"kind": "consent", "consent_version": "v1"})
-        v = exp.get(f"/api/sessions/{sid2}").json()
-        if v["step"]["trial"]["controller_mode"].startswith("bc:") and not models:
+        plan = exp.get(f"/api/sessions/{sid2}").json()["plan"]
+        first = plan["sections"][0]["trials"][0]["controller_mode"]
+        if first.startswith("bc:"):
             r = exp.post(f"/api/sessions/{sid2}/record")
             assert r.status_code == 422 and "BC model chosen" in r.json()["detail"]
+        # With two (quickly trained) models the whole evaluation session runs, breaks included.
+        ids = bc_jobs.train_and_store(
+            imported_db, 1, ["natural", "guided"], [0], epochs=1, out_dir=tmp_path
+        )
+        study, sid3 = _new_session(exp, "evaluation", models={"natural": ids[0], "guided": ids[1]})
+        assert _walk(exp, tablet, sid3) == 3
+        done = exp.post(f"/api/sessions/{sid3}/actions", json={"kind": "finish"}).json()
+        assert done["status"] == "completed" and done["progress"]["done"] == 3
+    res = exp.get(f"/api/studies/{study}/results").json()
+    assert res["n_ratings"] == 3
+    assert {p: res["likert"][p]["n"] for p in ("wizard_of_oz", "natural_bc", "guided_bc")} == {
+        "wizard_of_oz": 1, "natural_bc": 1, "guided_bc": 1,
+    }  # fmt: skip
 
 
 @pytest.mark.slow
