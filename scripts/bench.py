@@ -48,11 +48,34 @@ def rows_of(name: str, part: dict) -> list[tuple[str, float | None, float | None
                     )
                     out.append((f"control loop {run}: {stage}", v["p50"], v["p99"], "ms", target))
     elif name == "load":
-        for key, v in part.items():
-            if isinstance(v, dict) and "p50" in v and "p99" in v:
-                out.append(
-                    (f"load: {key}", v["p50"], v["p99"], v.get("unit", "ms"), v.get("target", ""))
-                )
+        f = part["figures"]
+        out.append(
+            (
+                f"load {f['seconds']:.0f} s: failed requests of {f['requests']}",
+                f["failed_requests"],
+                None,
+                "",
+                "0",
+            )
+        )
+        for key, label in (
+            ("rating_submit_ms", "rating submit"),
+            ("open_rating_ms", "open rating"),
+            ("tablet_state_ms", "tablet state"),
+        ):
+            out.append((f"load: {label}", f[key]["p50"], f[key]["p99"], "ms", ""))
+        for path, v in f["dashboard_ms"].items():
+            out.append((f"load: dashboard {path}", v["p50"], v["p99"], "ms", ""))
+        j = f["jitter_under_load"]
+        out.append(
+            (
+                "load: controller period deviation under load",
+                j["period_dev_ms_p50"],
+                j["period_dev_ms_p99"],
+                "ms",
+                "p99 ≤ 5 ms (idle target)",
+            )
+        )
     return out
 
 

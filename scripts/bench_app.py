@@ -144,13 +144,17 @@ def main(argv: list[str] | None = None) -> int:
                 )
             )
         sid, eid = infos[0].session_id, infos[0].id
-        seq = _times(lambda: submit_rating(db, sid, 3, uuid.uuid4().hex, eid), 200)
+        seq = _times(
+            lambda: submit_rating(db, sid, 3, uuid.uuid4().hex, eid, item=uuid.uuid4().hex), 200
+        )
         rows.append(_row("rating submit, one client (service)", seq))
         lat: list[float] = []
         lock = threading.Lock()
 
         def tablet() -> None:
-            mine = _times(lambda: submit_rating(db, sid, 4, uuid.uuid4().hex, eid), 25)
+            mine = _times(
+                lambda: submit_rating(db, sid, 4, uuid.uuid4().hex, eid, item=uuid.uuid4().hex), 25
+            )
             with lock:
                 lat.extend(mine)
 
