@@ -132,30 +132,20 @@ def tablet_rate(request: Request, token: str, body: TabletRating):
     sid = tablet_token_session(request, token)
     open_ = _open_rating(db, sid)
     item = (open_ or {}).get("item", "performance")
+    is_open = bool(open_) and open_["episode_id"] == body.episode_id
     try:
-        if not open_ or open_["episode_id"] != body.episode_id:
-            # A retry of an answer stored before the rating closed is still answered.
-            res = submit_rating(
-                db,
-                sid,
-                body.value,
-                body.client_request_id,
-                body.episode_id,
-                item,
-                actor="tablet",
-                only_existing=True,
-            )
-        else:
-            res = submit_rating(
-                db,
-                sid,
-                body.value,
-                body.client_request_id,
-                body.episode_id,
-                item,
-                actor="tablet",
-                close_open_rating=True,
-            )
+        # Not open (any more): only a retry of an answer stored before it closed is answered.
+        res = submit_rating(
+            db,
+            sid,
+            body.value,
+            body.client_request_id,
+            body.episode_id,
+            item,
+            actor="tablet",
+            only_existing=not is_open,
+            close_open_rating=is_open,
+        )
     except RatingError as e:
         raise HTTPException(e.status, e.detail) from None
     return JSONResponse(res.rating, status_code=201 if res.created else 200)
