@@ -21,7 +21,7 @@ import numpy as np
 from app.domain import published as fmt
 from app.storage.db import Database
 from app.storage.models import Study
-from app.storage.repo import EpisodeInfo, iter_study_episodes
+from app.storage.repo import EpisodeInfo, iter_study_episodes, list_episodes, load_step_arrays
 
 FORMATS = ("published", "csv")
 # Published folder names per condition of an HBF or evaluation study.
@@ -160,23 +160,18 @@ def _published(db: Database, study_id: int, kind: str, config: dict) -> Iterator
     yield z
     root = _EXPERIMENT[kind]
     with db.read() as s:
-        # Group episodes by recording folder; a folder's files are written when it is complete.
-        folders: dict[str, list[tuple[EpisodeInfo, dict]]] = defaultdict(list)
-        infos: list[EpisodeInfo] = []
-        for info, arrays in iter_study_episodes(s, study_id):
-            if info.incomplete:
-                continue
-            infos.append(info)
-            folders[_folder(root, kind, info, None)].append((info, arrays))
+        infos = [i for i in list_episodes(s, study_id=study_id)[0] if not i.incomplete]
     numbers = _subject_numbers(infos)
-    renamed: dict[str, list[tuple[EpisodeInfo, dict]]] = defaultdict(list)
-    for eps in folders.values():
-        for info, arrays in eps:
-            renamed[_folder(root, kind, info, numbers[info.participant_id])].append((info, arrays))
-    for folder, eps in sorted(renamed.items()):
-        eps.sort(key=lambda x: (x[0].section_position, x[0].trial_position, x[0].id))
+    # Group episode ids by recording folder; one folder's arrays are in memory at a time.
+    folders: dict[str, list[EpisodeInfo]] = defaultdict(list)
+    for info in infos:
+        folders[_folder(root, kind, info, numbers[info.participant_id])].append(info)
+    for folder, eps in sorted(folders.items()):
+        eps.sort(key=lambda x: (x.section_position, x.trial_position, x.id))
+        with db.read() as s:
+            arrays = load_step_arrays(s, [e.id for e in eps])
         for name, (_, field) in fmt.RECORDING_FILES.items():
-            text = fmt.format_recording([arrays[field] for _, arrays in eps]).encode()
+            text = fmt.format_recording([arrays[e.id][field] for e in eps]).encode()
             yield z.add(f"{folder}/{name}", text, rows=text.count(b"\n"))
     for name, rows in _order_lists(kind, infos, numbers, config).items():
         text = fmt.format_int_table(rows).encode()
