@@ -92,3 +92,42 @@ def test_audit_chain_detects_an_edit(any_db):
     with any_db.read() as s:
         ok, msg = audit.verify_chain(s)
     assert not ok and msg == "audit event 2: content does not match its hash"
+
+
+def test_step_arrays_with_a_missing_value_read_as_absent(any_db):
+    """A step recorded with no pose (JSON null) makes the episode's observation absent, on
+    both backends, while the other arrays still load."""
+    from app.storage.models import Episode, Participant, Section, Step, Study, StudySession, Trial
+    from app.storage.repo import episode_arrays
+
+    with any_db.write() as s:
+        st = Study(name="x", kind="evaluation", config={})
+        p = Participant(code="P-NULLS01")
+        s.add_all([st, p])
+        s.flush()
+        sess = StudySession(study_id=st.id, participant_id=p.id, state={})
+        s.add(sess)
+        s.flush()
+        sec = Section(session_id=sess.id, position=1, condition="wizard_of_oz")
+        s.add(sec)
+        s.flush()
+        tr = Trial(section_id=sec.id, position=1)
+        s.add(tr)
+        s.flush()
+        ep = Episode(trial_id=tr.id, study_id=st.id)
+        s.add(ep)
+        s.flush()
+        for t in range(3):
+            s.add(
+                Step(
+                    episode_id=ep.id,
+                    t=t,
+                    observation=None if t == 1 else [0.1] * 6,
+                    joints=[0.2 * t] * 6,
+                )
+            )
+        eid = ep.id
+    with any_db.read() as s:
+        a = episode_arrays(s, eid)
+    assert a["observation"] is None and a["command"] is None
+    assert a["joints"].shape == (3, 6) and a["joints"][2, 0] == 0.4

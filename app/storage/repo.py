@@ -166,7 +166,9 @@ def load_step_arrays(
         arrays: dict[str, np.ndarray | None] = {}
         for j, f in enumerate(fields, start=3):
             cells = [r[j] for r in rs]
-            if not cells or any(c is None for c in cells):
+            # A step without the array holds SQL NULL or JSON null, depending on how it was
+            # written; either makes the episode's array absent.
+            if not cells or any(c is None or c == "null" for c in cells):
                 arrays[f] = None
             elif isinstance(cells[0], str):
                 arrays[f] = np.asarray(json.loads("[" + ",".join(cells) + "]"), float)
