@@ -259,6 +259,8 @@ def extract(fileobj: BinaryIO, dest: Path, limits: Limits = Limits()) -> None:
         zlib.error,
         lzma.LZMAError,
         EOFError,
+        # zipfile raises this for a compression method it cannot read (e.g. a zip made with
+        # deflate64): the archive is refused as unsupported, not a server error.
         NotImplementedError,
         io.UnsupportedOperation,
     ) as e:
