@@ -536,3 +536,23 @@ def test_upload_needs_login_and_csrf(db, client_for, small_tree):
     c = client_for(db)
     del c.headers["X-CSRF-Token"]
     assert upload(c, b"x").status_code == 403
+
+
+def test_zip_with_an_unreadable_compression_method_is_refused(tmp_path):
+    import io
+    import zipfile
+
+    from app.services.archive import ArchiveError, extract
+
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        zf.writestr("a.csv", "inf inf\n")
+    raw = bytearray(buf.getvalue())
+    # Rewrite the method field (offset 8 local header, 10 central directory) to 9: deflate64.
+    local = raw.find(b"PK\x03\x04")
+    central = raw.find(b"PK\x01\x02")
+    raw[local + 8 : local + 10] = (9).to_bytes(2, "little")
+    raw[central + 10 : central + 12] = (9).to_bytes(2, "little")
+    (tmp_path / "out").mkdir()
+    with pytest.raises(ArchiveError, match="compression method 9"):
+        extract(io.BytesIO(bytes(raw)), tmp_path / "out")

@@ -163,6 +163,11 @@ def _copy(src: BinaryIO, target: Path, name: str, budget: _Budget, check_ratio: 
     target.chmod(0o644)
 
 
+# The compression methods Python's zipfile can read; others (deflate64, ...) are refused up
+# front with a message instead of failing half-way through the extraction.
+ZIP_METHODS = (zipfile.ZIP_STORED, zipfile.ZIP_DEFLATED, zipfile.ZIP_BZIP2, zipfile.ZIP_LZMA)
+
+
 def _extract_zip(fileobj: BinaryIO, dest: Path, limits: Limits) -> None:
     budget = _Budget(limits)
     with zipfile.ZipFile(fileobj) as zf:
@@ -178,6 +183,11 @@ def _extract_zip(fileobj: BinaryIO, dest: Path, limits: Limits) -> None:
                 raise ArchiveError(f"archive: member {info.filename!r} is {what}")
             if info.flag_bits & 0x1:
                 raise ArchiveError(f"archive: member {info.filename!r} is encrypted")
+            if info.compress_type not in ZIP_METHODS:
+                raise ArchiveError(
+                    f"archive: member {info.filename!r} uses compression method "
+                    f"{info.compress_type}, which cannot be read (use deflate)"
+                )
             declared += info.file_size
             if declared > limits.total_bytes:
                 raise ArchiveTooLarge(
@@ -259,9 +269,6 @@ def extract(fileobj: BinaryIO, dest: Path, limits: Limits = Limits()) -> None:
         zlib.error,
         lzma.LZMAError,
         EOFError,
-        # zipfile raises this for a compression method it cannot read (e.g. a zip made with
-        # deflate64): the archive is refused as unsupported, not a server error.
-        NotImplementedError,
         io.UnsupportedOperation,
     ) as e:
         raise ArchiveError(f"archive: damaged or unsupported ({type(e).__name__}: {e})") from None
