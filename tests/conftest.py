@@ -207,10 +207,54 @@ def client_for(tmp_path):
         c.close()
 
 
+def wait_until_serving(proc, url: str, output, timeout: float = 30) -> None:
+    """Poll ``url`` until the process answers; its output is the error if it dies first."""
+    import httpx
+
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            httpx.get(url, timeout=1)
+            return
+        except httpx.TransportError:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                proc.kill()
+                raise RuntimeError(output()) from None
+            time.sleep(0.1)
+
+
+def stop_process(proc) -> None:
+    proc.terminate()
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def make_trial(database, code: str = "P-TRIAL01") -> tuple[int, int]:
+    """A study with one participant, session, section and trial to record into; (study, trial)."""
+    from app.storage.models import Participant, Section, Study, StudySession, Trial
+
+    with database.write() as s:
+        st = Study(name="fixture", kind="evaluation", config={})
+        p = Participant(code=code)
+        s.add_all([st, p])
+        s.flush()
+        sess = StudySession(study_id=st.id, participant_id=p.id, state={})
+        s.add(sess)
+        s.flush()
+        sec = Section(session_id=sess.id, position=1, condition="wizard_of_oz")
+        s.add(sec)
+        s.flush()
+        tr = Trial(section_id=sec.id, position=1)
+        s.add(tr)
+        s.flush()
+        return st.id, tr.id
+
+
 @contextlib.contextmanager
 def start_controller(database_url: str, *options: str):
     """The controller process (simulated robots, replayed poses) on a free loopback port."""
-    import httpx
 
     port = _free_port()
     env = {**os.environ, "APP_DATABASE_URL": database_url, "APP_ENV": "test"}
@@ -220,21 +264,8 @@ def start_controller(database_url: str, *options: str):
         cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
     )  # fmt: skip
     base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 30
-    while True:
-        try:
-            httpx.get(base + "/state", timeout=1)
-            break
-        except httpx.TransportError:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                proc.kill()
-                raise RuntimeError(proc.stdout.read()) from None
-            time.sleep(0.1)
+    wait_until_serving(proc, base + "/state", lambda: proc.stdout.read())
     try:
         yield base
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process(proc)

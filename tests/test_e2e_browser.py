@@ -15,7 +15,6 @@ import os
 import re
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -23,7 +22,14 @@ import pytest
 from sqlalchemy import func, select
 
 from app.storage.models import Episode, Rating
-from tests.conftest import ROOT, TEST_PASSWORD, _free_port, start_controller
+from tests.conftest import (
+    ROOT,
+    TEST_PASSWORD,
+    _free_port,
+    start_controller,
+    stop_process,
+    wait_until_serving,
+)
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
@@ -51,7 +57,6 @@ expect = sync_api.expect
 def _serve(database_url: str, controller_url: str, data_dir: Path, log: Path) -> Iterator[str]:
     """``python -m app serve`` on a free port; its log goes to a file so a chatty access log
     can never fill a pipe and stall the server."""
-    import httpx
 
     port = _free_port()
     env = {
@@ -67,24 +72,11 @@ def _serve(database_url: str, controller_url: str, data_dir: Path, log: Path) ->
             cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
         )  # fmt: skip
     base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 30
-    while True:
-        try:
-            httpx.get(base + "/login", timeout=1)
-            break
-        except httpx.TransportError:
-            if proc.poll() is not None or time.monotonic() > deadline:
-                proc.kill()
-                raise RuntimeError(log.read_text()) from None
-            time.sleep(0.1)
+    wait_until_serving(proc, base + "/login", log.read_text)
     try:
         yield base
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_process(proc)
 
 
 @pytest.fixture

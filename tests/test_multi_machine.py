@@ -12,8 +12,8 @@ import pytest
 from sqlalchemy import func, select
 
 from app.controller.recorder import EpisodeRecorder
-from app.storage.models import Participant, Section, Step, Study, StudySession, Trial
-from tests.conftest import _migrated, new_pg_database
+from app.storage.models import Participant, Step, Study, StudySession
+from tests.conftest import _migrated, make_trial, new_pg_database
 
 
 class CuttableProxy:
@@ -76,21 +76,7 @@ def test_recording_survives_a_dropped_database_link(pg_server):
     port = int(url.rsplit(":", 1)[1].split("/")[0])
     proxy = CuttableProxy(port)
     direct = _migrated(url)
-    with direct.write() as s:
-        st = Study(name="remote", kind="evaluation", config={})
-        p = Participant(code="P-REMOTE1")
-        s.add_all([st, p])
-        s.flush()
-        sess = StudySession(study_id=st.id, participant_id=p.id, state={})
-        s.add(sess)
-        s.flush()
-        sec = Section(session_id=sess.id, position=1, condition="wizard_of_oz")
-        s.add(sec)
-        s.flush()
-        tr = Trial(section_id=sec.id, position=1)
-        s.add(tr)
-        s.flush()
-        trial_id = tr.id
+    _, trial_id = make_trial(direct, "P-REMOTE1")
     from app.storage.db import Database
 
     remote = Database(url.replace(f":{port}/", f":{proxy.port}/"))

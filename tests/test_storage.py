@@ -97,24 +97,13 @@ def test_audit_chain_detects_an_edit(any_db):
 def test_step_arrays_with_a_missing_value_read_as_absent(any_db):
     """A step recorded with no pose (JSON null) makes the episode's observation absent, on
     both backends, while the other arrays still load."""
-    from app.storage.models import Episode, Participant, Section, Step, Study, StudySession, Trial
+    from app.storage.models import Episode, Step
     from app.storage.repo import episode_arrays
+    from tests.conftest import make_trial
 
+    study_id, trial_id = make_trial(any_db, "P-NULLS01")
     with any_db.write() as s:
-        st = Study(name="x", kind="evaluation", config={})
-        p = Participant(code="P-NULLS01")
-        s.add_all([st, p])
-        s.flush()
-        sess = StudySession(study_id=st.id, participant_id=p.id, state={})
-        s.add(sess)
-        s.flush()
-        sec = Section(session_id=sess.id, position=1, condition="wizard_of_oz")
-        s.add(sec)
-        s.flush()
-        tr = Trial(section_id=sec.id, position=1)
-        s.add(tr)
-        s.flush()
-        ep = Episode(trial_id=tr.id, study_id=st.id)
+        ep = Episode(trial_id=trial_id, study_id=study_id)
         s.add(ep)
         s.flush()
         for t in range(3):
