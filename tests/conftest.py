@@ -231,6 +231,27 @@ def stop_process(proc) -> None:
         proc.kill()
 
 
+def replay_and_trial(database, condition: str, study_id: int | None = None, pick=None):
+    """A stored episode of ``condition`` to replay and a new trial in its section: (episode, trial).
+
+    ``pick`` chooses among the episodes' infos (default: the first).
+    """
+    from sqlalchemy import func, select
+
+    from app.storage.models import Trial
+    from app.storage.repo import list_episodes
+
+    with database.read() as s:
+        infos, _ = list_episodes(s, study_id=study_id, condition=condition)
+    src = pick(infos) if pick is not None else infos[0]
+    with database.write() as s:
+        last = s.scalar(select(func.max(Trial.position)).where(Trial.section_id == src.section_id))
+        trial = Trial(section_id=src.section_id, position=(last or 0) + 1)
+        s.add(trial)
+        s.flush()
+        return src, trial.id
+
+
 def make_trial(database, code: str = "P-TRIAL01") -> tuple[int, int]:
     """A study with one participant, session, section and trial to record into; (study, trial)."""
     from app.storage.models import Participant, Section, Study, StudySession, Trial

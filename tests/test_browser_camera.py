@@ -16,16 +16,15 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from sqlalchemy import func, select
+from sqlalchemy import select
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
 from app.controller.browser_camera import TAKEN_OVER, BrowserCamera
 from app.controller.pose import PoseEstimator, PoseSample
 from app.controller.robot import FakeClock
-from app.storage.models import Section, Step, Trial
-from app.storage.repo import list_episodes
-from tests.conftest import start_controller
+from app.storage.models import Step
+from tests.conftest import replay_and_trial, start_controller
 from tests.test_pose import _frame_640x480, astronaut, pose_model  # noqa: F401 - fixtures
 
 MAX_AGE_S = 0.25
@@ -186,16 +185,8 @@ def test_replay_controller_takes_no_browser_frames(imported_db):
 
 def _new_trial(db) -> tuple[int, int]:
     """A replayed WoZ episode (its performer joints move the simulated wizard) and a new trial."""
-    with db.read() as s:
-        infos, _ = list_episodes(s, study_id=3, condition="wizard_of_oz")
-    src = infos[0]
-    with db.write() as s:
-        last = s.scalar(select(func.max(Trial.position)).where(Trial.section_id == src.section_id))
-        trial = Trial(section_id=src.section_id, position=(last or 0) + 1)
-        s.add(trial)
-        s.flush()
-        assert s.get(Section, src.section_id).condition == "wizard_of_oz"
-        return src.id, trial.id
+    src, trial = replay_and_trial(db, "wizard_of_oz", study_id=3)
+    return src.id, trial
 
 
 def test_episode_records_browser_poses(browser_controller, imported_db, person_jpeg):

@@ -11,9 +11,8 @@ import httpx
 import pytest
 from sqlalchemy import func, select
 
-from app.storage.models import Episode, Section, Step, Trial
-from app.storage.repo import list_episodes
-from tests.conftest import start_controller
+from app.storage.models import Episode, Step, Trial
+from tests.conftest import replay_and_trial, start_controller
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -25,16 +24,13 @@ def controller(imported_db):
 
 
 def _woz_and_trial(db) -> tuple[int, int]:
-    with db.read() as s:
-        infos, _ = list_episodes(s, study_id=3, condition="wizard_of_oz")
-    src = next(i for i in infos if i.subject_number == 4)
-    with db.write() as s:
-        last = s.scalar(select(func.max(Trial.position)).where(Trial.section_id == src.section_id))
-        trial = Trial(section_id=src.section_id, position=(last or 0) + 1)
-        s.add(trial)
-        s.flush()
-        assert s.get(Section, src.section_id).condition == "wizard_of_oz"
-        return src.id, trial.id
+    src, trial = replay_and_trial(
+        db,
+        "wizard_of_oz",
+        study_id=3,
+        pick=lambda infos: next(i for i in infos if i.subject_number == 4),
+    )
+    return src.id, trial
 
 
 def _wait_idle(base, timeout=15.0):
@@ -106,3 +102,38 @@ def test_bad_requests(controller, imported_db):
     r = httpx.post(base + "/episodes", json={"trial_id": 10**6, "mode": "wizard_of_oz",
                                              "replay_episode_id": 1})  # fmt: skip
     assert r.status_code == 404
+
+
+def test_delay_diversion_is_sized_with_the_study_prior(controller, imported_db, published):
+    """diversion:RBF-1 takes its prior from the study's normal runs and records what it chose."""
+    from app.controller.kinematics import hand_pose
+    from app.domain.diversion import phi_prior_steps, reference_phi
+    from app.services.diversion_prior import study_prior
+
+    src, trial_id = replay_and_trial(imported_db, "normal:RBF-1")
+    t0 = time.monotonic()
+    want = study_prior(imported_db, src.study_id, "RBF-1")
+    print(f"\nstudy prior {want} in {time.monotonic() - t0:.2f} s")
+    # The same prior from the published files directly (not through the database).
+    ref = [
+        reference_phi("RBF-1", e.arrays["joints"], e.arrays["human_hand"], hand_pose)
+        for e in published.episodes
+        if e.experiment == "robot_factor_experiment" and e.condition.startswith("normal:")
+    ]
+    assert want.phi_prior_steps is not None
+    assert want.phi_prior_steps == phi_prior_steps(ref)
+    assert want.reference_episodes == len(ref)
+
+    body = {"trial_id": trial_id, "mode": "diversion:RBF-1", "study_id": src.study_id,
+            "replay_episode_id": src.id, "steps": 40}  # fmt: skip
+    r = httpx.post(controller + "/episodes", json=body)
+    assert r.status_code == 200, r.text
+    eid = r.json()["episode_id"]
+    st = _wait_idle(controller)
+    info = st["last_episode"]["mode_info"]["diversion"]
+    assert info["phi_prior_steps"] == want.phi_prior_steps
+    assert info["r_div"] == 0.5 and "trigger_step" in info
+    with imported_db.read() as s:
+        stored = s.get(Episode, eid).mode_info
+    assert stored["diversion"] == info
+    assert httpx.get(controller + "/state").json()["robot_health"] == {}  # the simulator

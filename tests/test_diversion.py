@@ -12,10 +12,13 @@ RBF-4 is exact (an affine map of HipRoll); RBF-5 is exact where RWristYaw keeps 
 hold; RBF-3 is exact per step, so only the set of hold steps the segmentation finds may differ
 (median within 0.02); RBF-2 replays at rate 1 − r exactly, but the slowed tail of the reach falls
 under the robot's still speed and is counted as hold, which drops the slowest steps (median within
-0.1); RBF-1 and RBF-6 delay by whole steps, so where the online φ̂ equals the offline φ_nor the
-realised delay is within 1.5 steps of r·|φ_nor| (0.5 rounding + 1 for the central-difference onset
-at the edge of a hold), which for delays of 1-4 steps is a large ratio error: reported, and the
-median asserted only loosely.
+0.1). RBF-1 and RBF-6 shift the robot's event by whole steps, sized from the episode's own φ̂
+when the human's event is seen in time and otherwise from the prior of the other episodes
+(leave-one-out, as a study has it from its earlier normal runs). Where φ̂ equals the offline
+φ_nor the realised shift is within one step of the one the transform chose (holding a pose inside
+a speed ramp can lengthen the measured hold by the step whose central difference straddles it).
+One step is 1/|φ_nor| of ratio, so the median ratio is asserted within one step at the median
+|φ_nor|.
 """
 
 from __future__ import annotations
@@ -24,9 +27,16 @@ import numpy as np
 import pytest
 
 from app.controller.kinematics import clamp, hand_pose
-from app.domain.diversion import DiversionParams, divert_episode, make_diversion
+from app.domain.diversion import (
+    DiversionParams,
+    divert_episode,
+    make_diversion,
+    phi_prior_steps,
+    reference_phi,
+)
 from app.domain.features import compute_features
-from app.domain.tasks.fistbump import STEP_PERIOD
+from app.domain.segmentation import segment
+from app.domain.tasks.fistbump import STEP_PERIOD, FistBumpParams
 
 R = 0.5
 
@@ -45,14 +55,25 @@ def _woz_streams(published):
     ]  # fmt: skip
 
 
+def _priors(episodes, rbf):
+    """Per episode, the prior a study would have from all the other episodes."""
+    if rbf not in ("RBF-1", "RBF-6"):
+        return [None] * len(episodes)
+    ref = [reference_phi(rbf, e.arrays["joints"], e.arrays["human_hand"], hand_pose)
+           for e in episodes]  # fmt: skip
+    return [phi_prior_steps(ref[:i] + ref[i + 1 :]) for i in range(len(episodes))]
+
+
 def realised(published, rbf, episodes=None):
     out, skipped = [], []
-    for ep in episodes or _woz_streams(published):
+    episodes = episodes or _woz_streams(published)
+    for ep, prior in zip(episodes, _priors(episodes, rbf), strict=True):
         # Normal mode commands the performer's joints clamped into the limits (the loop clamps
         # every command); some recorded joints lie just outside them (DATA-FORMAT.md §3).
         nor = compute_features("fistbump", _arrays(ep, clamp(ep.arrays["joints"])), [rbf])[rbf]
+        params = DiversionParams(r_div=R, phi_prior_steps=prior)
         div_j, info = divert_episode(
-            rbf, ep.arrays["joints"], ep.arrays["human_hand"], hand_pose, DiversionParams(r_div=R)
+            rbf, ep.arrays["joints"], ep.arrays["human_hand"], hand_pose, params
         )
         div = compute_features("fistbump", _arrays(ep, div_j), [rbf])[rbf]
         if nor.value is None or div.value is None:
@@ -96,17 +117,23 @@ def test_realised_ratio_on_published_woz(published, rbf):
         assert abs(np.median(r) - R) <= 0.1
         assert np.all(r < R + 0.05)  # never faster than asked: slowing only removes slow steps
     else:
-        exact = [
+        nor_steps = np.array([nor for _, nor, *_ in rows]) / STEP_PERIOD
+        exact = 0
+        matched = [
             (nor, div, info) for _, nor, div, _, info in rows
-            if info.get("overshoot_steps") == 0
+            if info.get("sized_from") == "episode" and info.get("overshoot_steps") == 0
             and round(info["phi_nor_estimate_steps"] * STEP_PERIOD, 9) == round(nor, 9)
         ]  # fmt: skip
-        print(f"{rbf}: {len(exact)} episodes with the online estimate equal to the offline one")
-        assert exact, "no episode where the online onset estimate matched"
-        for nor, div, _ in exact:
-            steps = abs(div - nor) / STEP_PERIOD
-            assert abs(steps - R * abs(nor) / STEP_PERIOD) <= 1.5 + 1e-9
-        assert np.median(r) > 0
+        assert len(matched) >= len(rows) // 3, "the online φ̂ rarely matches the offline φ_nor"
+        for nor, div, info in matched:
+            chosen = 0 if info["delay_steps"] == 0 else info["pre_steps"] + info["delay_steps"]
+            shift = (div - nor) / STEP_PERIOD
+            assert abs(shift - chosen) <= 1 + 1e-9, (nor, div, info)
+            exact += abs(shift - chosen) < 1e-9
+        one_step = 1.0 / np.median(np.abs(nor_steps))
+        print(f"{rbf}: φ̂ = φ_nor in {len(matched)}, shift exact in {exact}; "
+              f"median |φ_nor| {np.median(np.abs(nor_steps)):.1f} steps")  # fmt: skip
+        assert abs(np.median(r) - R) <= one_step + 1e-9
 
 
 def test_transforms_are_causal(published):
@@ -144,3 +171,101 @@ def test_unknown_rbf_and_bad_parameters():
         make_diversion("RBF-2", hand_pose, DiversionParams(direction=1))
     with pytest.raises(ValueError):
         DiversionParams(r_div=0)
+
+
+def _first_online_event(rbf, ep):
+    """(step seen, event step) of the transform's online human event, or None."""
+    div = make_diversion(rbf, hand_pose, DiversionParams(max_pending_steps=10**6))
+    for t in range(len(ep.arrays["joints"])):
+        div.step(ep.arrays["joints"][t], ep.arrays["human_hand"][t])
+        event = div._human_event()
+        if event is not None:
+            return t, event
+    return None
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("rbf", ["RBF-1", "RBF-6"])
+def test_online_human_event_agrees_with_the_segmentation(published, rbf):
+    """The online human event is the offline one (within a step) in most episodes, and seen soon.
+
+    Soon enough matters: φ_nor is 1-4 steps, so a detector that needs the whole reach (the
+    segmentation needs a hold before it places a reach) would always be too late.
+    """
+    params = FistBumpParams().human
+    agree, lags, n = 0, [], 0
+    for ep in _woz_streams(published):
+        seg = segment(ep.arrays["human_hand"], params)
+        offline = seg.reach_start if rbf == "RBF-1" else seg.hold_end
+        if offline is None:
+            continue
+        n += 1
+        found = _first_online_event(rbf, ep)
+        if found is not None and abs(found[1] - offline) <= 1:
+            agree += 1
+            lags.append(found[0] - offline)
+    print(f"\n{rbf}: online = offline ±1 in {agree}/{n}, median lag {np.median(lags)} steps")
+    assert agree >= n / 2
+    assert np.median(lags) <= 3
+
+
+@pytest.mark.slow
+def test_reach_delay_leaves_the_withdrawal_alone(published):
+    """RBF-1's puppet catches up inside the hold, so RBF-6 stays as it was (within a step)."""
+    same, total, off = 0, 0, []
+    for ep in _woz_streams(published):
+        joints = clamp(ep.arrays["joints"])
+        nor = compute_features("fistbump", _arrays(ep, joints), ["RBF-6"])["RBF-6"].value
+        div_j, info = divert_episode(
+            "RBF-1", joints, ep.arrays["human_hand"], hand_pose, DiversionParams(phi_prior_steps=2)
+        )
+        if nor is None or info.get("withdraw_lag_steps") != 0 or not info.get("delay_steps"):
+            continue
+        total += 1
+        div = compute_features("fistbump", _arrays(ep, div_j), ["RBF-6"])["RBF-6"].value
+        assert div is not None
+        same += abs(div - nor) < 1e-9
+        off.append(abs(div - nor) / STEP_PERIOD)
+    # The catch-up is a jump to the live performer; when the performer's hold ends at that very
+    # step, the central-difference speed there changes and the measured onset can move a step.
+    assert total >= 10
+    assert same >= 0.9 * total
+    assert max(off) <= 1 + 1e-9
+
+
+def _leading_robot(human_onset: int, T: int = 40):
+    """The performer reaches from step 3; the human from ``human_onset`` (robot leads)."""
+    joints = np.tile([1.5, -0.2, 1.2, 0.5, -0.1, 0.0], (T, 1))
+    s = np.clip((np.arange(T) - 3) / 6.0, 0, 1)
+    joints[:, 0] = 1.5 - 1.2 * s  # RShoulderPitch raises the arm
+    human = np.zeros((T, 3))
+    human[:, 0] = -0.4 * np.clip((np.arange(T) - human_onset) / 6.0, 0, 1)
+    return joints, human
+
+
+def test_leading_robot_waits_the_prior_then_follows_the_human():
+    joints, human = _leading_robot(human_onset=30)
+    _, info = divert_episode("RBF-1", joints, human, hand_pose, DiversionParams(phi_prior_steps=6))
+    assert info["sized_from"] == "prior"
+    assert info["delay_steps"] + info["pre_steps"] == 3  # round(0.5 * 6)
+    # Without a prior the hold ends at the safety bound.
+    _, info = divert_episode("RBF-1", joints, human, hand_pose, DiversionParams())
+    assert info["delay_steps"] == DiversionParams().max_pending_steps
+    assert "no prior" in info["released"]
+
+
+def test_phi_prior_uses_only_the_episodes_that_waited():
+    ref = [(True, -2.0), (True, 4.0), (False, 30.0), (None, 1.0), (True, None), (True, -3.0)]
+    assert phi_prior_steps(ref) == 3.0
+    assert phi_prior_steps([(False, 2.0)]) is None
+    with pytest.raises(ValueError):
+        DiversionParams(phi_prior_steps=-1)
+
+
+def test_reference_phi_on_a_published_stream(published):
+    ep = _woz_streams(published)[3]
+    pending, phi = reference_phi("RBF-1", ep.arrays["joints"], ep.arrays["human_hand"], hand_pose)
+    want = compute_features("fistbump", _arrays(ep, clamp(ep.arrays["joints"])), ["RBF-1"])
+    value = want["RBF-1"].value
+    assert phi == (None if value is None else pytest.approx(value / STEP_PERIOD))
+    assert pending in (True, False, None)

@@ -2,7 +2,8 @@
 
 The stand-in runs in its own process (this file run as a script), so a test can kill it
 the way a robot drops off the network. Its ALMotion is a SimulatedPepper in real time,
-and ALSystem reports a configurable NAOqi version.
+ALSystem reports a configurable NAOqi version and ALMemory serves the battery and joint
+temperature keys (left out with ALSystem by ``--no-system``, a robot with ALMotion alone).
 """
 
 from __future__ import annotations
@@ -83,6 +84,23 @@ class StandInSystem:
         return self._version
 
 
+class StandInMemory:
+    """ALMemory's getListData over the sensor keys NaoqiPepper.health reads."""
+
+    def __init__(self) -> None:
+        from app.controller.naoqi_pepper import HEALTH_KEYS
+
+        self.data = {k: 41.0 for k in HEALTH_KEYS[1:]}
+        self.data[HEALTH_KEYS[0]] = 0.83
+        self.data["Device/SubDeviceList/RElbowRoll/Temperature/Sensor/Value"] = 74.0
+
+    def getListData(self, keys):  # noqa: N802 - NAOqi's name
+        missing = [k for k in keys if k not in self.data]
+        if missing:
+            raise RuntimeError(f"ALMemory::getListData: unknown key {missing[0]}")
+        return [self.data[k] for k in keys]
+
+
 def serve(url: str, version: str, with_system: bool, slow_s: float) -> None:
     import qi
 
@@ -91,6 +109,7 @@ def serve(url: str, version: str, with_system: bool, slow_s: float) -> None:
     session.registerService("ALMotion", StandInMotion(version, slow_s))
     if with_system:
         session.registerService("ALSystem", StandInSystem(version))
+        session.registerService("ALMemory", StandInMemory())
     print("ENDPOINT", session.endpoints()[0], flush=True)
     threading.Event().wait()
 
@@ -221,7 +240,26 @@ def test_version_from_almotion_without_alsystem(server):
     robot = NaoqiPepper(srv.url)
     robot.connect()
     assert robot.version == "2.9.5.172"
+    # No ALMemory either: health says why instead of failing the robot.
+    health = robot.health()
+    assert health["available"] is False and "ALMemory" in health["reason"]
+    robot.observe()  # the motion session is unaffected
     robot.disconnect()
+
+
+def test_health_from_almemory(server):
+    srv = server()
+    robot = NaoqiPepper(srv.url)
+    robot.connect()
+    health = robot.health()
+    assert health["available"] is True
+    assert health["battery"] == pytest.approx(0.83)
+    assert set(health["temperatures_c"]) == set(kin.JOINT_NAMES)
+    assert health["temperatures_c"]["RShoulderPitch"] == pytest.approx(41.0)
+    assert health["hot_joints"] == ["RElbowRoll"]  # 74 deg C, over the warning level
+    robot.disconnect()
+    with pytest.raises(RobotNotConnected):
+        robot.health()
 
 
 def test_call_deadline(server):

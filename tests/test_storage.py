@@ -120,3 +120,16 @@ def test_step_arrays_with_a_missing_value_read_as_absent(any_db):
         a = episode_arrays(s, eid)
     assert a["observation"] is None and a["command"] is None
     assert a["joints"].shape == (3, 6) and a["joints"][2, 0] == 0.4
+
+
+def test_migrations_build_the_schema_the_models_declare(any_db):
+    """Alembic's autogenerate finds nothing to add: every model change has its migration."""
+    from alembic.autogenerate import compare_metadata
+    from alembic.runtime.migration import MigrationContext
+
+    from app.storage.models import Base
+
+    with any_db.engine.connect() as conn:
+        ctx = MigrationContext.configure(conn, opts={"compare_type": False})
+        diff = compare_metadata(ctx, Base.metadata)
+    assert diff == [], diff

@@ -57,6 +57,15 @@ _LOST = ("socket is not connected", "session closed", "not connected", "connecti
          "broken pipe", "disconnected", "end of file")  # fmt: skip
 
 
+# ALMemory sensor keys (NAOqi 2.x "Device/SubDeviceList"): battery charge (0..1) and the
+# temperature (deg C) of each controlled joint.
+HEALTH_KEYS = ("Device/SubDeviceList/Battery/Charge/Sensor/Value",) + tuple(
+    f"Device/SubDeviceList/{name}/Temperature/Sensor/Value" for name in kin.JOINT_NAMES
+)
+# Pepper's joint temperature warning level (NAOqi's diagnosis starts reducing stiffness above it).
+HOT_JOINT_C = 70.0
+
+
 def robot_url(address: str, port: int = DEFAULT_PORT) -> str:
     """``tcp://IP:9559`` from an IP, ``IP:port`` or a full URL."""
     if "://" in address:
@@ -96,6 +105,7 @@ class NaoqiPepper(Robot):
         self._session_factory = session_factory
         self._session: Any = None
         self._motion: Any = None
+        self._memory: Any = None
         self.version: str | None = None
         self._lost = False
 
@@ -145,7 +155,7 @@ class NaoqiPepper(Robot):
     def disconnect(self) -> None:
         if self._session is not None:
             _close_quietly(self._session)
-        self._session = self._motion = None
+        self._session = self._motion = self._memory = None
         self._lost = False
 
     # --- Robot interface -------------------------------------------------------------
@@ -172,6 +182,27 @@ class NaoqiPepper(Robot):
             raise ValueError(f"stiffness must be in [0, 1], got {value}")
         motion = self._require()
         self._call(motion, "setStiffnesses", list(kin.JOINT_NAMES), v)
+
+    def health(self) -> dict[str, Any]:
+        """Battery charge and the six joints' temperatures, from ALMemory's sensor keys.
+
+        A hot joint is a safety matter: NAOqi lowers its stiffness to protect the motor, so the
+        puppet would stop following. Read on demand (the live view), never in the control loop.
+        Without ALMemory, or if it fails to answer, says why instead of raising.
+        """
+        self._require()
+        try:
+            if self._memory is None:
+                self._memory = self._call(self._session, "service", "ALMemory")
+            values = self._call(self._memory, "getListData", list(HEALTH_KEYS))
+        except RobotDisconnected:
+            raise
+        except (RobotError, AttributeError) as exc:
+            return {"available": False, "reason": f"ALMemory: {exc}"}
+        vals = [None if v is None else float(v) for v in values]
+        temps = dict(zip(kin.JOINT_NAMES, vals[1:], strict=True))
+        hot = [n for n, t in temps.items() if t is not None and t >= HOT_JOINT_C]
+        return {"available": True, "battery": vals[0], "temperatures_c": temps, "hot_joints": hot}
 
     # --- internals -------------------------------------------------------------------
     def _require(self) -> Any:

@@ -17,6 +17,7 @@ stay marked incomplete with their flushed steps.
 
 from __future__ import annotations
 
+import json
 import queue
 import threading
 import time
@@ -184,7 +185,7 @@ class EpisodeRecorder:
         if self._error is not None:
             raise RecorderError(f"recording failed: {self._error}") from self._error
 
-    def complete(self) -> str:
+    def complete(self, mode_info: dict[str, Any] | None = None) -> str:
         """Flush, then mark the episode complete with its step count and content hash."""
         self._drain()
         out: dict[str, str] = {}
@@ -197,14 +198,25 @@ class EpisodeRecorder:
                 ep.n_steps = len(arrays["t"])
                 ep.content_hash = out["digest"]
                 ep.incomplete = False
+                if mode_info is not None:
+                    ep.mode_info = json_safe(mode_info)
 
         self._with_retry(write)
         return out["digest"]
 
-    def abort(self, reason: str) -> None:
+    def abort(self, reason: str, mode_info: dict[str, Any] | None = None) -> None:
         """Flush and keep the episode incomplete, flagged with ``reason``."""
         self._drain()
         with self.db.write() as s:
             ep = s.get(Episode, self.episode_id)
             ep.flags = [*(ep.flags or []), reason]
             ep.incomplete = True
+            if mode_info is not None:
+                ep.mode_info = json_safe(mode_info)
+
+
+def json_safe(info: dict[str, Any]) -> dict[str, Any]:
+    # Mode infos may hold numpy scalars; the JSON column needs plain numbers.
+    return json.loads(
+        json.dumps(info, default=lambda o: o.item() if hasattr(o, "item") else str(o))
+    )

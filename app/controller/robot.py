@@ -14,6 +14,7 @@ import abc
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -110,6 +111,10 @@ class Robot(abc.ABC):
     @abc.abstractmethod
     def disconnect(self) -> None:
         """Close the connection; safe to call twice."""
+
+    def health(self) -> dict[str, Any]:
+        """Battery and joint temperatures where the robot reports them; {} where it does not."""
+        return {}
 
     @property
     @abc.abstractmethod

@@ -10,10 +10,14 @@ API:
   replay_episode_id?} starts recording an episode for an existing Trial and returns its id.
   ``replay_episode_id`` replays that stored episode's poses (pose source ``replay``) and, with the
   simulated robot, moves the simulated performer along its recorded joints. ``r_div`` defaults to
-  the study's configured value.
+  the study's configured value. ``phi_prior_steps`` (RBF-1/RBF-6 diversions) defaults to the prior
+  from the study's earlier normal-mode episodes (``app.services.diversion_prior``); the value used
+  is in the episode's mode info and in ``/state``'s ``last_episode``.
 * ``POST /stop`` ends the running episode early (kept, incomplete, flagged "stopped").
 * ``POST /estop`` / ``POST /estop/release``: the emergency stop (see ``loop``).
-* ``GET /state``: mode, step, episode id, pose ok, joints, loop timing p50/p99, late steps, health.
+* ``GET /state``: mode, step, episode id, pose ok, joints, loop timing p50/p99, late steps, health;
+  between episodes also ``robot_health`` (a real Pepper's battery and joint temperatures from
+  ALMemory; {} for the simulator).
 * ``GET /live``: Server-Sent Events, one ``data:`` JSON message per ``live_period_s`` (20 Hz by
   default, at least the 10 Hz a live view needs) with the state and the pose skeleton (wrist and
   elbow). SSE rather than a WebSocket: the view only listens.
@@ -55,13 +59,16 @@ from app.controller.loop import (
     VideoPoseInput,
 )
 from app.controller.modes import make_mode, validate_mode
-from app.controller.recorder import EpisodeRecorder, leftover_incomplete
+from app.controller.recorder import EpisodeRecorder, json_safe, leftover_incomplete
 from app.controller.robot import Clock, MonotonicClock, Robot
+from app.domain.diversion import DiversionParams
+from app.services.diversion_prior import WAITING_RBFS, study_prior
 from app.storage.db import Database
 from app.storage.models import Study
 from app.storage.repo import episode_arrays
 
 ROOT = Path(__file__).resolve().parents[2]
+HEALTH_PERIOD_S = 5.0
 
 
 class EpisodeRequest(BaseModel):
@@ -69,6 +76,7 @@ class EpisodeRequest(BaseModel):
     mode: str
     study_id: int | None = None
     r_div: float | None = Field(None, gt=0)
+    phi_prior_steps: float | None = Field(None, ge=0)
     steps: int = Field(60, ge=1, le=10000)
     step_period: float = Field(0.05, gt=0, le=10)
     replay_episode_id: int | None = None
@@ -118,6 +126,9 @@ class Controller:
         self._lock = threading.Lock()
         self.last_error: str | None = None
         self.last_episode: dict[str, Any] | None = None
+        # Each recorded normal episode's prior entry, computed once (app.services.diversion_prior).
+        self._reference_cache: dict = {}
+        self._health: tuple[float, dict[str, Any]] | None = None
         self.loop.go_home()
 
     def _robots(
@@ -158,7 +169,9 @@ class Controller:
                         raise HTTPException(404, f"study {req.study_id} not found")
                     r_div = float((study.config or {}).get("r_div", 0.5))
             pose, performer = self._inputs(req)
-            mode = make_mode(req.mode, r_div or 0.5, self._load_policy)
+            mode = make_mode(
+                req.mode, r_div or 0.5, self._load_policy, self._diversion_params(req, r_div)
+            )
             self.loop.pose, self.loop.performer = pose, performer
             self.loop.config = LoopConfig(
                 steps=req.steps, step_period=req.step_period, watchdog_s=self.watchdog_s
@@ -175,6 +188,16 @@ class Controller:
             )
             self._thread.start()
             return episode_id
+
+    def _diversion_params(self, req: EpisodeRequest, r_div: float | None) -> DiversionParams | None:
+        rbf = req.mode.partition(":")[2]
+        if not req.mode.startswith("diversion:") or rbf not in WAITING_RBFS:
+            return None
+        prior = req.phi_prior_steps
+        if prior is None and req.study_id is not None:
+            found = study_prior(self.db, req.study_id, rbf, cache=self._reference_cache)
+            prior = found.phi_prior_steps
+        return DiversionParams(r_div=r_div or 0.5, phi_prior_steps=prior)
 
     def _inputs(self, req: EpisodeRequest) -> tuple[PoseInput | None, PerformerInput | None]:
         arrays: dict[str, Any] | None = None
@@ -208,16 +231,18 @@ class Controller:
     def _run(self, mode, recorder: EpisodeRecorder, episode_id: int) -> None:
         try:
             result = self.loop.run_episode(mode, recorder, episode_id=episode_id)
+            info = result.mode_info
             if result.estopped:
-                recorder.abort("estopped")
+                recorder.abort("estopped", info)
             elif result.steps < self.loop.config.steps:
-                recorder.abort("stopped")
+                recorder.abort("stopped", info)
             else:
-                recorder.complete()
+                recorder.complete(info)
             self.last_episode = {
                 "episode_id": episode_id, "steps": result.steps, "late_steps": result.late_steps,
                 "estopped": result.estopped, "watchdog_steps": result.watchdog_steps,
                 "no_pose_steps": result.no_pose_steps, "timing": result.timing_summary(),
+                "mode_info": json_safe(info),
             }  # fmt: skip
         except Exception:
             self.last_error = traceback.format_exc(limit=5)
@@ -266,9 +291,15 @@ class Controller:
             last_error=self.last_error,
         )
         if not self.running:
-            # The loop thread is not using the robot: report the pose measured now.
+            # The loop thread is not using the robot: report the pose measured now, and its
+            # battery and joint temperatures (read at most every HEALTH_PERIOD_S; between
+            # episodes only, so a slow answer can never cost the loop a step).
             with self._lock:
                 s["joints"] = self.puppet.observe().joints.tolist()
+                now = self.clock.now()
+                if self._health is None or now - self._health[0] >= HEALTH_PERIOD_S:
+                    self._health = (now, self.puppet.health())
+        s["robot_health"] = None if self._health is None else self._health[1]
         return s
 
     def close(self) -> None:

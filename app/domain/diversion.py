@@ -13,15 +13,24 @@ task's parameters) on the part of each stream seen so far, so the online estimat
 same definition as the RBF itself.
 
 * **RBF-1, reach delay.** φ = robot reach onset − human reach onset. The performer's reach is
-  *triggered* at the first step whose hand displacement from the previous step reaches the robot's
-  ``still_speed``. From then the puppet holds the pose of the step before and, after D steps,
-  replays the performer delayed by D: the puppet stream is the performer stream with that pose
-  repeated D times, so φ_div = φ_nor + D exactly. D = round(r · |φ̂_nor|) with
-  φ̂_nor = (performer onset, walked back over moving steps as the segmentation does) − (human
-  reach onset from the human stream so far). When the human has not been seen reaching yet (the
-  robot moved first) the puppet keeps holding until the human onset appears; if more than D steps
-  have passed by then, the delay is what has passed (an overshoot, reported in ``info()``), and
-  after ``max_pending_steps`` without a human onset the hold is released.
+  *triggered* at the first step at which its hand is ``robot_onset_distance`` from home and moved
+  at least the robot's ``still_speed`` since the step before; its onset is walked back over moving
+  steps as the segmentation does. From then the puppet holds the pose of the step before and,
+  after D steps, replays the performer delayed by D (the puppet stream is the performer stream
+  with that pose repeated), so the puppet's onset moves by D (plus the ``pre`` moving steps sent
+  before the trigger, see ``_hold_for``). The wanted shift is round(r · |φ̂_nor|), ties up, with
+  φ̂_nor = performer onset − human onset, the human onset seen online as soon as the hand has
+  left rest by ``human_onset_distance`` (the offline segmentation needs the hold before it places
+  a reach: far too late for delays of 1-4 steps). Once the delayed replay has shown the
+  performer's hold, the puppet catches up inside it, so the withdrawal (RBF-6) is not delayed.
+* **RBF-1 and RBF-6 when the robot leads.** If the performer's event comes before the human's has
+  been seen, φ_nor does not exist yet. The puppet then holds for round(r · prior) steps, the prior
+  being the expected |φ_nor| in exactly that state: the median |φ_nor| of the study's earlier
+  normal-mode episodes in which the transform would have waited (:func:`phi_prior_steps`,
+  computed by ``app.services.diversion_prior`` from the recorded streams). If the human's event
+  appears during the hold, the episode's own φ̂ sizes it instead (a longer hold only, never a
+  shorter one: an overshoot is reported in ``info()``). Without a prior (a study's first episodes)
+  the hold ends after ``max_pending_steps``, a safety bound, not a size.
 * **RBF-2, reach velocity.** The puppet replays the performer time-warped at rate ρ = 1 − r from
   the reach trigger: the same path in ρ⁻¹ times the time, so the mean reach speed is ρ · φ_nor and
   the ratio is r whatever the stream (joint targets are interpolated linearly between recorded
@@ -48,27 +57,31 @@ same definition as the RBF itself.
   The hand point lies on the wrist-yaw axis, so the hand position and the segmentation do not
   change.
 * **RBF-6, withdraw delay.** φ = robot withdraw onset − human withdraw onset. The trigger is the
-  first step at which the segmentation of the performer stream so far shows its hold ended; the
-  puppet then holds the pose of the step before for D steps and replays the performer delayed by
-  D, with D = round(r · |φ̂_nor|) and φ̂_nor from the performer's and the human's hold ends seen so
-  far (pending, as for RBF-1, while the human has not withdrawn yet).
+  first step at which the segmentation of the performer stream so far shows its hold ended (the
+  robot hand has no tracking noise, so that is the step it first moves); the puppet then holds the
+  pose of the step before for D steps and replays the performer delayed by D, with D sized as for
+  RBF-1 from φ̂_nor = performer hold end − the first human hold end the segmentation of the
+  human stream so far shows (or from the prior, above).
 
-Rounding D to whole steps bounds the error of RBF-1/RBF-6 by half a step; since many published
-delays are only 1-4 steps, the realised ratio of a single episode can be far from r even when the
-transform does exactly what it should. Every choice is a field of :class:`DiversionParams`.
+Shifts are whole control steps, and the RBFs are measured on the step grid with central-difference
+speeds, so a single episode's realised ratio is a multiple of 1/|φ_nor|: with the published
+|φ_nor| of 1-4 steps, r = 0.5 cannot be met exactly by any transform in most episodes. The
+transform chooses the nearest realisable shift; tests/test_diversion.py checks that choice per
+episode and the median ratio over the published WoZ streams. Every choice is a field of
+:class:`DiversionParams`.
 """
 
 from __future__ import annotations
 
 import abc
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
-from app.domain.segmentation import robot_hand_in_base_frame, segment
+from app.domain.segmentation import robot_hand_in_base_frame, segment, smooth, step_speed
 from app.domain.tasks.fistbump import FISTBUMP, HIPROLL, RWRISTYAW, FistBumpParams
 
 # joints (6,) -> (hand position (3,), hand orientation wx, wy, wz (3,)); the controller passes
@@ -87,11 +100,15 @@ class DiversionParams:
     # transform's default (RBF-2 and RBF-4: -1, the others: +1).
     direction: int | None = None
     features: FistBumpParams = field(default_factory=FistBumpParams)
-    # RBF-1/RBF-6: release the hold after this many steps without a human onset.
+    # RBF-1/RBF-6: |φ_nor| (steps) expected when the robot's event comes before the human's has
+    # been seen: the median |φ_nor| of the study's earlier normal-mode episodes in which the
+    # transform would have waited (:func:`phi_prior_steps`). None: no such episodes yet.
+    phi_prior_steps: float | None = None
+    # RBF-1/RBF-6, safety bound: with no prior, release the hold after this many steps without a
+    # human event, so a human who never reaches cannot freeze the robot.
     max_pending_steps: int = 3
-    # RBF-1: the human reach is looked for online with this away threshold (m) instead of the
-    # segmentation's: the onset is still found by walking back over moving steps, but as soon as
-    # the hand has left rest by this much rather than by the full away threshold.
+    # RBF-1: the human reach is seen online once the smoothed hand is this far (m) from rest;
+    # its onset is then walked back over moving steps as the segmentation does.
     human_onset_distance: float = 0.03
     # RBF-1: the performer's reach is triggered once its hand is this far (m) from home and
     # moving; small wizard adjustments near home do not trigger it.
@@ -109,12 +126,15 @@ class DiversionParams:
             raise ValueError("direction must be -1, +1 or None")
         if self.max_pending_steps < 0 or self.ik_iterations < 1:
             raise ValueError("max_pending_steps must be >= 0 and ik_iterations >= 1")
+        if self.phi_prior_steps is not None and not (self.phi_prior_steps >= 0):
+            raise ValueError("phi_prior_steps must be >= 0")
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "r_div": self.r_div,
             "direction": self.direction,
             "features": self.features.to_dict(),
+            "phi_prior_steps": self.phi_prior_steps,
             "max_pending_steps": self.max_pending_steps,
             "human_onset_distance": self.human_onset_distance,
             "robot_onset_distance": self.robot_onset_distance,
@@ -134,6 +154,8 @@ class Diversion(abc.ABC):
 
     rbf: str = ""
     default_direction: int = 1
+    # What the transform does, for the experimenter's instructions (default direction).
+    summary: str = ""
 
     def __init__(self, hand: HandFn, params: DiversionParams | None = None) -> None:
         self.hand = hand
@@ -148,6 +170,7 @@ class Diversion(abc.ABC):
         self._ori: list[np.ndarray] = []
         self._human: list[np.ndarray] = []  # gaps filled with the last known hand
         self._human_seen = False
+        self._human_start = 0  # the step of self._human[0]
         self.events: dict[str, Any] = {}
 
     @property
@@ -156,13 +179,18 @@ class Diversion(abc.ABC):
 
     def step(self, performer: np.ndarray, human_hand: np.ndarray | None = None) -> np.ndarray:
         """Puppet targets for this step, from the performer's joints and the human hand."""
-        q = np.asarray(performer, dtype=np.float64).reshape(6)
+        # The reference is the performer as normal mode would command it: clamped into the
+        # joint limits (some recorded joints lie just outside them, DATA-FORMAT.md §3), so the
+        # diverted stream differs from the normal one only by the transform.
+        q = clamp_joints(np.asarray(performer, dtype=np.float64).reshape(6))
         self.t += 1
         pos, ori = self.hand(q)
         self._perf.append(q)
         self._hand.append(np.asarray(pos, dtype=np.float64))
         self._ori.append(np.asarray(ori, dtype=np.float64))
         if human_hand is not None and np.all(np.isfinite(human_hand)):
+            if not self._human:
+                self._human_start = self.t
             self._human.append(np.asarray(human_hand, dtype=np.float64).reshape(3))
             self._human_seen = True
         elif self._human:
@@ -181,13 +209,11 @@ class Diversion(abc.ABC):
     def _robot_seg(self):
         return segment(np.asarray(self._hand), self.params.features.robot)
 
-    def _human_seg(self, away_threshold: float | None = None):
+    def _human_seg(self):
+        """The human stream's segmentation so far (indices from ``self._human_start``)."""
         if len(self._human) < 2:
             return None
-        params = self.params.features.human
-        if away_threshold is not None:
-            params = replace(params, away_threshold=away_threshold)
-        return segment(np.asarray(self._human), params)
+        return segment(np.asarray(self._human), self.params.features.human)
 
     def _moved(self) -> bool:
         """The performer hand moved at least still_speed since the previous step."""
@@ -196,12 +222,12 @@ class Diversion(abc.ABC):
         d = np.linalg.norm(self._hand[-1] - self._hand[-2])
         return bool(d >= self.params.features.robot.still_speed)
 
-    def _onset_walked_back(self) -> int:
-        """The robot reach onset as the segmentation would place it, seen from this step."""
+    def _onset_walked_back(self, floor: int = 0) -> int:
+        """The robot's movement onset as the segmentation would place it, seen from this step."""
         p = np.asarray(self._hand)
         speed = np.linalg.norm(np.gradient(p, axis=0), axis=1) if len(p) > 1 else np.zeros(1)
         rs = self.t
-        while rs > 0 and speed[rs - 1] >= self.params.features.robot.still_speed:
+        while rs > floor and speed[rs - 1] >= self.params.features.robot.still_speed:
             rs -= 1
         return rs
 
@@ -218,6 +244,7 @@ class _HoldThenDelay(Diversion):
         self.trigger: int | None = None
         self.robot_event: int | None = None
         self.delay: int | None = None
+        self.pre = 0
 
     @abc.abstractmethod
     def _detect_trigger(self) -> int | None:
@@ -232,56 +259,150 @@ class _HoldThenDelay(Diversion):
             if event is None:
                 return q
             self.trigger, self.robot_event = self.t, event
-            self.events.update(trigger_step=self.t, robot_event_step=event)
+            # Puppet steps already sent after the event moved it: they count as delay, because
+            # the puppet's own event is placed where it resumes moving after the hold.
+            self.pre = max(0, self.trigger - 1 - event)
+            self.events.update(trigger_step=self.t, robot_event_step=event, pre_steps=self.pre)
         held = self.t - self.trigger  # steps held so far, this one excluded
         if self.delay is None:
             human = self._human_event()
+            p = self.params
             if human is not None:
                 phi = self.robot_event - human
-                wanted = int(math.floor(self.r * abs(phi) + 0.5))
-                # Steps the puppet already moved after the event (up to the trigger) count as
-                # delay: its onset is placed where it resumes moving after the hold.
-                wanted = max(0, wanted - (self.trigger - 1 - self.robot_event))
+                wanted = self._hold_for(_round_half_up(self.r * abs(phi)), held)
                 self.delay = max(wanted, held)
                 self.events.update(
-                    phi_nor_estimate_steps=phi, delay_wanted_steps=wanted,
+                    phi_nor_estimate_steps=phi, delay_wanted_steps=wanted, sized_from="episode",
+                    sized_step=self.t,
                     delay_steps=self.delay, overshoot_steps=self.delay - wanted,
                 )  # fmt: skip
-            elif held >= self.params.max_pending_steps:
+            elif p.phi_prior_steps is not None:
+                wanted = self._hold_for(_round_half_up(self.r * p.phi_prior_steps), held)
+                if held >= wanted:
+                    self.delay = held
+                    self.events.update(
+                        delay_wanted_steps=wanted, delay_steps=held, sized_from="prior",
+                        sized_step=self.t,
+                        overshoot_steps=held - wanted,
+                    )  # fmt: skip
+            elif held >= p.max_pending_steps:
                 self.delay = held
-                self.events.update(delay_steps=held, released="no human onset seen")
+                self.events.update(delay_steps=held, released="no human event seen, no prior")
         if self.delay is None or self.t < self.trigger + self.delay:
             return self._perf[self.trigger - 1]
-        return self._perf[self.t - self.delay]
+        return self._perf[self.t - self._lag()]
+
+    def _hold_for(self, shift: int, held: int) -> int:
+        """Hold steps whose realised shift of the puppet's event is nearest ``shift`` steps.
+
+        No hold shifts nothing. After the ``pre`` moving steps already sent, a hold of D steps
+        shifts the event by pre + D, because those steps become part of the delayed movement
+        (the puppet's event is where it resumes after the hold) - but only if the hold is seen
+        as still: at rest (pre = 0) any D >= 1 is, while in motion a single held step is not
+        (its central-difference speed spans the moving steps on both sides), so there D >= 2.
+        The nearest realisable shift is taken, ties to the larger (a diversion rather than
+        none). Once a step has been held, a hold is under way and only its length is chosen.
+        """
+        if shift <= 0 and held == 0:
+            return 0
+        shortest = 1 if self.pre == 0 else 2
+        hold = max(shortest, shift - self.pre)
+        if held == 0 and shift < (self.pre + hold) - shift:
+            return 0
+        return hold
+
+    def _lag(self) -> int:
+        """How far behind the performer the puppet replays once the hold is over."""
+        return self.delay
+
+
+def _round_half_up(x: float) -> int:
+    # Ties go up: with |φ_nor| of one step and r = 0.5, rounding down would send no diversion at
+    # all, while one step is the smallest diversion the control grid can make.
+    return int(math.floor(x + 0.5))
 
 
 class DelayReach(_HoldThenDelay):
     rbf = "RBF-1"
+    summary = "the puppet starts its reach later, by r_div times the delay it would have had"
+
+    def reset(self) -> None:
+        super().reset()
+        self.caught_up_lag: int | None = None
 
     def _detect_trigger(self) -> int | None:
         far = np.linalg.norm(self._hand[-1] - self._hand[0]) >= self.params.robot_onset_distance
         return self._onset_walked_back() if far and self._moved() else None
 
     def _human_event(self) -> int | None:
-        seg = self._human_seg(self.params.human_onset_distance)
-        return None if seg is None else seg.reach_start
+        return self._human_reach_onset()
+
+    def _human_reach_onset(self) -> int | None:
+        """The human reach onset (step index), as soon as the hand has left rest.
+
+        The offline segmentation needs the hold to have begun before it places the reach, which
+        is many steps too late for a delay of 1-4 steps. Online the episode starts with the hand
+        at rest, so rest is the median of the first three positions (robust to one MediaPipe
+        outlier); the reach is seen once the smoothed hand (the segmentation's own smoothing) is
+        ``human_onset_distance`` from rest, and its onset is found by walking back over moving
+        steps with the segmentation's still speed, as the offline segmentation does.
+        """
+        if len(self._human) < 3:
+            return None
+        h = np.asarray(self._human)
+        seg = self.params.features.human
+        rest = np.median(h[:3], axis=0)
+        p = smooth(h, seg.smooth_method, seg.smooth_window)
+        far = np.flatnonzero(np.linalg.norm(p - rest, axis=1) >= self.params.human_onset_distance)
+        if far.size == 0:
+            return None
+        speed = step_speed(p)
+        rs = int(far[0])
+        while rs > 0 and speed[rs - 1] >= seg.still_speed:
+            rs -= 1
+        return rs + self._human_start
+
+    def _lag(self) -> int:
+        # Along RBF-1 only: once the delayed replay reaches the performer's hold, the puppet
+        # catches up inside the hold (hold poses differ by millimetres), so the withdrawal is not
+        # delayed too. If the performer has withdrawn already, the puppet replays the withdrawal
+        # from the last hold pose, delayed as little as it can be.
+        if self.caught_up_lag is not None:
+            return self.caught_up_lag
+        seg = self._robot_seg()
+        # Only once the puppet has shown a hold of its own (min_hold_steps replayed hold steps),
+        # or a short performer hold would vanish from the puppet's stream.
+        shown = self.t - self.delay - (seg.hold_start if seg.hold_start is not None else self.t)
+        if seg.hold_start is not None and shown >= self.params.features.robot.min_hold_steps:
+            self.caught_up_lag = 0 if seg.hold_end is None else self.t - (seg.hold_end - 1)
+            self.events.update(caught_up_step=self.t, withdraw_lag_steps=self.caught_up_lag)
+            return self.caught_up_lag
+        return self.delay
 
 
 class DelayWithdraw(_HoldThenDelay):
     rbf = "RBF-6"
+    summary = "the puppet starts its withdrawal later, by r_div times the delay it would have had"
 
     def _detect_trigger(self) -> int | None:
+        # The robot hand carries no tracking noise, so the segmentation of the stream so far
+        # ends its hold at the first step it moves: no lag, and nothing already sent has moved.
         if self.t < 2:
             return None
         return self._robot_seg().hold_end
 
     def _human_event(self) -> int | None:
+        # The first hold end the segmentation of the human stream so far shows. Checked against
+        # the offline hold end on the published WoZ streams: it agrees within a step in 60 of 96
+        # episodes, a "left the hold by human_onset_distance" detector in only 44, at the same
+        # median detection lag of 3 steps (tests/test_diversion.py).
         seg = self._human_seg()
-        return None if seg is None else seg.hold_end
+        return None if seg is None or seg.hold_end is None else seg.hold_end + self._human_start
 
 
 class SlowReach(Diversion):
     rbf = "RBF-2"
+    summary = "the puppet replays the reach at 1 - r_div of its speed"
     default_direction = -1
 
     def __init__(self, hand: HandFn, params: DiversionParams | None = None) -> None:
@@ -329,6 +450,7 @@ class SlowReach(Diversion):
 
 class OffsetPosition(Diversion):
     rbf = "RBF-3"
+    summary = "the puppet holds its fist 1 + r_div times as far from the human's"
 
     def reset(self) -> None:
         super().reset()
@@ -380,6 +502,7 @@ class OffsetPosition(Diversion):
 
 class ScaleTorso(Diversion):
     rbf = "RBF-4"
+    summary = "the puppet's hip motion is scaled by 1 - r_div"
     default_direction = -1
 
     def _command(self, q: np.ndarray) -> np.ndarray:
@@ -393,6 +516,7 @@ class ScaleTorso(Diversion):
 
 class RotateWrist(Diversion):
     rbf = "RBF-5"
+    summary = "the puppet's wrist rotation while away from home grows by r_div of its size"
 
     def _command(self, q: np.ndarray) -> np.ndarray:
         if not self._away():
@@ -415,6 +539,70 @@ def make_diversion(rbf: str, hand: HandFn, params: DiversionParams | None = None
     except KeyError:
         raise ValueError(f"no diversion for {rbf!r}; known: {sorted(DIVERSIONS)}") from None
     return cls(hand, params)
+
+
+def pending_at_trigger(
+    rbf: str,
+    performer: np.ndarray,
+    human_hand: np.ndarray | None,
+    hand: HandFn,
+    params: DiversionParams | None = None,
+) -> bool | None:
+    """Whether RBF-1/RBF-6's transform would wait for the human on this recorded stream.
+
+    Replays the transform with no prior up to the performer's event: True when that event came
+    before the human's could be seen, False when the delay could be sized at once, None when the
+    performer's event never came.
+    """
+    p = replace(params or DiversionParams(), phi_prior_steps=None,
+                max_pending_steps=len(performer) + 1)  # fmt: skip
+    div = make_diversion(rbf, hand, p)
+    if not isinstance(div, _HoldThenDelay):
+        raise ValueError(f"{rbf} does not wait for the human")
+    perf = np.asarray(performer, dtype=np.float64)
+    for t in range(len(perf)):
+        div.step(perf[t], None if human_hand is None else human_hand[t])
+        if div.trigger is not None:
+            return div.delay is None
+    return None
+
+
+def reference_phi(
+    rbf: str,
+    performer: np.ndarray,
+    human_hand: np.ndarray,
+    hand: HandFn,
+    params: DiversionParams | None = None,
+) -> tuple[bool | None, float | None]:
+    """One normal-mode episode's entry for :func:`phi_prior_steps`: (pending, φ_nor in steps).
+
+    φ_nor is the RBF as the analyses compute it, on the performer clamped into the joint limits
+    (what normal mode commands) with its hand from ``hand``.
+    """
+    from app.domain.features import compute_features  # the features import the task registry
+
+    p = params or DiversionParams()
+    q = clamp_joints(np.asarray(performer, dtype=np.float64))
+    poses = [hand(row) for row in q]
+    arrays = {"human_hand": np.asarray(human_hand, dtype=np.float64), "joints": q,
+              "robot_hand": np.stack([x[0] for x in poses]),
+              "robot_ori": np.stack([x[1] for x in poses])}  # fmt: skip
+    value = compute_features("fistbump", arrays, [rbf], p.features)[rbf].value
+    phi = None if value is None else round(value / p.features.step_period, 6)
+    return pending_at_trigger(rbf, q, human_hand, hand, p), phi
+
+
+def phi_prior_steps(reference: Iterable[tuple[bool | None, float | None]]) -> float | None:
+    """``DiversionParams.phi_prior_steps`` from the study's earlier normal-mode episodes.
+
+    ``reference`` holds, per episode, :func:`pending_at_trigger` and the RBF's value φ_nor in
+    steps. The prior is only consulted while the transform waits for the human, so it is the
+    expected |φ_nor| *given* that state: the median |φ_nor| over the reference episodes in which
+    the transform would have waited (a median because a few recordings have a human event
+    seconds late). None when there is no such episode.
+    """
+    waited = [abs(float(phi)) for pending, phi in reference if pending and phi is not None]
+    return float(np.median(waited)) if waited else None
 
 
 def divert_episode(

@@ -53,6 +53,7 @@ from types import MappingProxyType
 from typing import Any, Literal
 
 from app.domain.counterbalance import STREAM_FACTORS, STREAM_MODES, mode_order_for, order_indices
+from app.domain.diversion import DIVERSIONS
 from app.domain.published import (
     BASELINE_CODE_TO_CONDITION,
     MODE_CODE_TO_NAME,
@@ -302,9 +303,11 @@ def _rbf_sections(config: StudyConfig, task: Task, participant_index: int) -> li
             if mode == "normal":
                 what = "normal mode: the puppet follows the performer exactly"
             else:
+                transform = DIVERSIONS.get(rbf.id)
+                how = transform.summary if transform is not None else rbf.diversion
                 what = (
                     f"diversion mode: the puppet diverges along {rbf.id} only "
-                    f"({rbf.diversion}), r_div = {config.r_div:g}"
+                    f"({how}), r_div = {config.r_div:g}"
                 )
             exp = (
                 f"Block {block} of {len(blocks)}, {rbf.id} ({rbf.name}), run {run} of 2, "

@@ -143,6 +143,9 @@ class Episode(Base):
     excluded_reason: Mapped[str | None] = mapped_column(Text)
     flags: Mapped[list[str]] = mapped_column(JSON, default=list)
     source: Mapped[str | None] = mapped_column(String(300))
+    # What the controller's mode chose for this episode (a diversion's sizes and prior, the BC
+    # model): the record a manipulation check needs. None for imported episodes.
+    mode_info: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     trial: Mapped[Trial] = relationship(back_populates="episodes")
     steps: Mapped[list[Step]] = relationship(

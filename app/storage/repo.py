@@ -46,6 +46,7 @@ class EpisodeInfo:
     excluded_reason: str | None
     flags: list[str]
     source: str | None
+    mode_info: dict | None = None
 
     @property
     def subject_number(self) -> int | None:
@@ -104,6 +105,7 @@ def _info(row) -> EpisodeInfo:
         excluded_reason=ep.excluded_reason,
         flags=list(ep.flags or []),
         source=ep.source,
+        mode_info=ep.mode_info,
     )
 
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import JSONResponse, StreamingResponse
@@ -52,6 +52,11 @@ class EpisodeOut(BaseModel):
     excluded_reason: str | None
     flags: list[str]
     source: str | None
+    mode_info: dict[str, Any] | None = Field(
+        None,
+        description="what the controller's mode chose (a diversion's sizes and prior); "
+        "null for imported episodes",
+    )
 
 
 class EpisodePage(BaseModel):

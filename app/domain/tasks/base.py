@@ -52,7 +52,9 @@ class FeatureDef:
     # RBFs: the sign of (diversion - normal) the diversion is designed to produce:
     # +1 higher, -1 lower, 0 not fixed by the design (the check then only reports what happened).
     expected_direction: int = 0
-    diversion: str = ""  # how the diversion is produced
+    # How the published deployment produced the diversion (DATA-FORMAT.md §4); the controller's
+    # own transforms are described in app.domain.diversion.
+    diversion: str = ""
     guidance: str = ""  # HBFs: the instruction given in the guided trial for this feature
 
     def __post_init__(self) -> None:
