@@ -4,7 +4,9 @@
     simulated puppet, mode wizard_of_oz;
 (b) a video file (written here from skimage.data.astronaut() frames with cv2.VideoWriter) +
     MediaPipe (build/pose_landmarker_full.task) + simulated puppet + a BC policy trained for a
-    couple of epochs on the published natural episodes (its latency does not depend on training).
+    couple of epochs on the published natural episodes (its latency does not depend on training);
+(c) as (a), in mode diversion:RBF-3, the heaviest transform (a small inverse-kinematics solve
+    per step while the arm is away from home; "policy" is the transform's time).
 
 Targets: p99 frame→command (capture + pose + policy + send) ≤ 33 ms; period jitter (start of a
 step minus its deadline) p99 ≤ 5 ms. Other processes on the machine slow every figure here; the
@@ -33,7 +35,7 @@ from app.controller.loop import (  # noqa: E402
     ReplayWizard,
     VideoPoseInput,
 )
-from app.controller.modes import FollowMode, PolicyMode  # noqa: E402
+from app.controller.modes import DiversionMode, FollowMode, PolicyMode  # noqa: E402
 from app.controller.robot import MonotonicClock  # noqa: E402
 from app.controller.sim_pepper import SimulatedPepper  # noqa: E402
 
@@ -112,6 +114,9 @@ def main(argv: list[str] | None = None) -> int:
         ReplayWizard(performer, np.tile(woz.arrays["joints"], (reps, 1))), clock, cfg,
     )  # fmt: skip
     results["a_replay_sim_woz"], late_a = run(loop, FollowMode(), args.steps)
+    loop.pose = ReplayPoseInput(np.tile(woz.arrays["observation"], (reps, 1)))
+    loop.performer = ReplayWizard(performer, np.tile(woz.arrays["joints"], (reps, 1)))
+    results["c_replay_sim_diversion_rbf3"], late_c = run(loop, DiversionMode("RBF-3"), args.steps)
 
     policy = tiny_policy(args.data, args.epochs)
     with tempfile.TemporaryDirectory() as tmp:
@@ -141,6 +146,7 @@ def main(argv: list[str] | None = None) -> int:
     for run_name, stages, late in (
         ("a_replay_sim_woz", results["a_replay_sim_woz"], late_a),
         ("b_video_mediapipe_sim_bc", results["b_video_mediapipe_sim_bc"], late_b),
+        ("c_replay_sim_diversion_rbf3", results["c_replay_sim_diversion_rbf3"], late_c),
     ):
         f2c, jit = stages["frame_to_command"]["p99"], stages["jitter"]["p99"]
         ok = f2c <= TARGET_FRAME_TO_COMMAND_MS and jit <= TARGET_JITTER_MS
