@@ -137,3 +137,31 @@ def test_delay_diversion_is_sized_with_the_study_prior(controller, imported_db, 
         stored = s.get(Episode, eid).mode_info
     assert stored["diversion"] == info
     assert httpx.get(controller + "/state").json()["robot_health"] == {}  # the simulator
+
+
+def test_recorded_diversion_runs_are_checked_within_the_run(controller, imported_db, client_for):
+    """A controller-recorded diversion run keeps both streams; the analyses measure r inside it."""
+    from app.services.analyses import AnalysisSettings, rbf_interpreter
+
+    made = {}
+    for rbf in ("RBF-4", "RBF-5"):
+        src, trial_id = replay_and_trial(imported_db, f"diversion:{rbf}")
+        body = {"trial_id": trial_id, "mode": f"diversion:{rbf}", "study_id": src.study_id,
+                "replay_episode_id": src.id}  # fmt: skip
+        r = httpx.post(controller + "/episodes", json=body)
+        assert r.status_code == 200, r.text
+        made[rbf] = r.json()["episode_id"]
+        assert not _wait_idle(controller)["last_error"]
+    res = rbf_interpreter(imported_db, src.study_id, AnalysisSettings())
+    within = res["manipulation_within_run"]
+    assert set(within) == {"RBF-4", "RBF-5"}  # the imported runs have no performer stream
+    for rbf, eid in made.items():
+        (row,) = within[rbf]["episodes"]
+        assert row["episode_id"] == eid
+        print(f"\n{rbf}: realised ratio inside the run {row.get('ratio')}")
+        # The commands are exact (tests/test_diversion.py); the puppet's measured joints follow
+        # them through the simulated motors' speed limits, which is what the participant saw.
+        assert abs(row["ratio"] - 0.5) < 0.05
+    page = client_for(imported_db).get(f"/studies/{src.study_id}/results")
+    assert page.status_code == 200
+    assert "Within each recorded diversion run" in page.text

@@ -359,6 +359,7 @@ def rbf_interpreter(db: Database, study_id: int, settings: AnalysisSettings) -> 
             "influential": influential,
             "n_ratings": sum(len(v) for v in ratings.values()),
             "manipulation_check": manip,
+            "manipulation_within_run": within_run_check(data.episodes, task, params),
             "rbf_definitions": [f.describe() for f in task.rbfs],
             "left_out": data.left_out,
             "settings": {
@@ -367,6 +368,56 @@ def rbf_interpreter(db: Database, study_id: int, settings: AnalysisSettings) -> 
             },
         }
     )
+
+
+def within_run_check(episodes: list[LoadedEpisode], task, params) -> dict[str, Any]:
+    """Per RBF, the realised ratio inside each controller-recorded diversion run.
+
+    A diversion run recorded by the controller holds both streams: the performer's joints (what
+    normal mode would have sent) and the puppet's measured joints. φ_nor is the RBF on the
+    performer stream (clamped into the joint limits, as normal mode commands it), φ_div on the
+    puppet's, both with the robot hand from the same forward kinematics and the same human hand,
+    so the ratio |φ_nor − φ_div| / |φ_nor| isolates the transform (and the puppet's tracking)
+    from everything else that differs between two runs. Imported runs have no performer stream.
+    """
+    from app.controller.kinematics import clamp, hand_pose
+
+    rows: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for e in episodes:
+        mode, _, rbf = e.info.condition.partition(":")
+        a = e.arrays
+        if mode != "diversion" or any(a.get(k) is None for k in ("performer_joints", "joints",
+                                                                 "human_hand")):  # fmt: skip
+            continue
+        values = {}
+        for name, q in (("performer", clamp(a["performer_joints"])), ("puppet", a["joints"])):
+            pos, ori = hand_pose(q)
+            arrays = {"human_hand": a["human_hand"], "joints": q, "robot_hand": pos,
+                      "robot_ori": ori}  # fmt: skip
+            values[name] = task.feature(rbf).compute(arrays, params)
+        nor, div = values["performer"], values["puppet"]
+        row: dict[str, Any] = {"episode_id": e.info.id, "subject": e.label,
+                               "performer": nor.to_dict(), "puppet": div.to_dict()}  # fmt: skip
+        if nor.value is None or div.value is None:
+            row["reason"] = nor.reason or div.reason
+        elif nor.value == 0:
+            row["reason"] = "phi_nor = 0: the ratio is undefined"
+        else:
+            row["ratio"] = abs(nor.value - div.value) / abs(nor.value)
+        rows[rbf].append(row)
+    out = {}
+    for f in task.rbfs:
+        if f.id not in rows:
+            continue
+        ratios = [r["ratio"] for r in rows[f.id] if "ratio" in r]
+        out[f.id] = {
+            "name": f.name,
+            "runs": len(rows[f.id]),
+            "n": len(ratios),
+            "median_realised_ratio": float(np.median(ratios)) if ratios else None,
+            "episodes": rows[f.id],
+        }
+    return out
 
 
 # -- Evaluation -------------------------------------------------------------------------------
