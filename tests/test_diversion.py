@@ -15,8 +15,9 @@ under the robot's still speed and is counted as hold, which drops the slowest st
 0.1). RBF-1 and RBF-6 shift the robot's event by whole steps, sized from the episode's own φ̂
 when the human's event is seen in time and otherwise from the prior of the other episodes
 (leave-one-out, as a study has it from its earlier normal runs). Where φ̂ equals the offline
-φ_nor the realised shift is within one step of the one the transform chose (holding a pose inside
-a speed ramp can lengthen the measured hold by the step whose central difference straddles it).
+φ_nor the realised shift is within one step of the one the transform expected: it simulates the
+measurement on the streams seen so far, and only a performer step it has not seen yet can change
+the central-difference speed at the end of the hold.
 One step is 1/|φ_nor| of ratio, so the median ratio is asserted within one step at the median
 |φ_nor|.
 """
@@ -126,7 +127,9 @@ def test_realised_ratio_on_published_woz(published, rbf):
         ]  # fmt: skip
         assert len(matched) >= len(rows) // 3, "the online φ̂ rarely matches the offline φ_nor"
         for nor, div, info in matched:
-            chosen = 0 if info["delay_steps"] == 0 else info["pre_steps"] + info["delay_steps"]
+            # The shift the transform expected from simulating the measurement on the streams
+            # seen so far (0 when it chose no hold).
+            chosen = info.get("shift_expected_steps", 0)
             shift = (div - nor) / STEP_PERIOD
             assert abs(shift - chosen) <= 1 + 1e-9, (nor, div, info)
             exact += abs(shift - chosen) < 1e-9

@@ -222,14 +222,9 @@ class Diversion(abc.ABC):
         d = np.linalg.norm(self._hand[-1] - self._hand[-2])
         return bool(d >= self.params.features.robot.still_speed)
 
-    def _onset_walked_back(self, floor: int = 0) -> int:
+    def _onset_walked_back(self) -> int:
         """The robot's movement onset as the segmentation would place it, seen from this step."""
-        p = np.asarray(self._hand)
-        speed = np.linalg.norm(np.gradient(p, axis=0), axis=1) if len(p) > 1 else np.zeros(1)
-        rs = self.t
-        while rs > floor and speed[rs - 1] >= self.params.features.robot.still_speed:
-            rs -= 1
-        return rs
+        return _walk_back(np.asarray(self._hand), self.t, self.params.features.robot.still_speed)
 
     def _away(self) -> bool:
         away = self.params.features.robot.away_threshold
@@ -293,27 +288,55 @@ class _HoldThenDelay(Diversion):
         return self._perf[self.t - self._lag()]
 
     def _hold_for(self, shift: int, held: int) -> int:
-        """Hold steps whose realised shift of the puppet's event is nearest ``shift`` steps.
+        """The hold length D whose measured shift of the puppet's event is nearest ``shift``.
 
-        No hold shifts nothing. After the ``pre`` moving steps already sent, a hold of D steps
-        shifts the event by pre + D, because those steps become part of the delayed movement
-        (the puppet's event is where it resumes after the hold) - but only if the hold is seen
-        as still: at rest (pre = 0) any D >= 1 is, while in motion a single held step is not
-        (its central-difference speed spans the moving steps on both sides), so there D >= 2.
-        The nearest realisable shift is taken, ties to the larger (a diversion rather than
-        none). Once a step has been held, a hold is under way and only its length is chosen.
+        The shift a hold produces is what the RBF's own measurement makes of it, and that
+        depends on the speeds around the hold: moving steps already sent before the hold become
+        part of the delayed movement (the puppet's event is where it resumes after the hold),
+        and a held step is only "still" if its central-difference speed is. So the candidate
+        holds are simulated: the puppet stream they would give (the stream so far with D copies
+        of the held pose, then the performer steps seen since) is measured with the event
+        definition (:meth:`_event_of`) against the performer's own stream. The nearest shift is
+        taken, ties to the larger (a diversion rather than none). Once a step has been held, a
+        hold is under way and only its length is chosen.
         """
         if shift <= 0 and held == 0:
             return 0
-        shortest = 1 if self.pre == 0 else 2
-        hold = max(shortest, shift - self.pre)
-        if held == 0 and shift < (self.pre + hold) - shift:
-            return 0
-        return hold
+        h = np.asarray(self._hand)
+        base = self._event_of(h)
+        k = self.trigger
+        best: tuple[tuple[int, int], int, int] | None = None
+        first = max(1, held)
+        for d in ([0] if held == 0 else []) + list(range(first, first + shift + 4)):
+            hyp = np.concatenate([h[:k], np.repeat(h[k - 1 : k], d, axis=0), h[k:]])
+            event = self._event_of(hyp)
+            if event is None or base is None:
+                continue
+            sim = event - base
+            key = (abs(sim - shift), -sim)
+            if best is None or key < best[0]:
+                best = (key, d, sim)
+        if best is None:  # the measurement cannot place the event yet: the shift is the hold
+            return max(first, shift)
+        self.events.update(shift_wanted_steps=shift, shift_expected_steps=best[2])
+        return best[1]
+
+    @abc.abstractmethod
+    def _event_of(self, hand: np.ndarray) -> int | None:
+        """The performer's event (as the RBF measures it) in a robot hand stream seen so far."""
 
     def _lag(self) -> int:
         """How far behind the performer the puppet replays once the hold is over."""
         return self.delay
+
+
+def _walk_back(hand: np.ndarray, start: int, still_speed: float) -> int:
+    """From ``start``, back over steps whose central-difference speed is not still."""
+    speed = step_speed(hand) if len(hand) > 1 else np.zeros(1)
+    rs = start
+    while rs > 0 and speed[rs - 1] >= still_speed:
+        rs -= 1
+    return rs
 
 
 def _round_half_up(x: float) -> int:
@@ -336,6 +359,11 @@ class DelayReach(_HoldThenDelay):
 
     def _human_event(self) -> int | None:
         return self._human_reach_onset()
+
+    def _event_of(self, hand: np.ndarray) -> int | None:
+        # The reach onset as the segmentation places it, walking back over moving steps from
+        # the newest step (at the trigger the excursion the segmentation needs is not there yet).
+        return _walk_back(hand, len(hand) - 1, self.params.features.robot.still_speed)
 
     def _human_reach_onset(self) -> int | None:
         """The human reach onset (step index), as soon as the hand has left rest.
@@ -390,6 +418,9 @@ class DelayWithdraw(_HoldThenDelay):
         if self.t < 2:
             return None
         return self._robot_seg().hold_end
+
+    def _event_of(self, hand: np.ndarray) -> int | None:
+        return segment(hand, self.params.features.robot).hold_end
 
     def _human_event(self) -> int | None:
         # The first hold end the segmentation of the human stream so far shows. Checked against
