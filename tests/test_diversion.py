@@ -10,16 +10,16 @@ skipped and counted; the realised ratios' median and spread are printed (``-s``)
 Tolerances, from what each transform guarantees (module docstring of app.domain.diversion):
 RBF-4 is exact (an affine map of HipRoll); RBF-5 is exact where RWristYaw keeps one sign over the
 hold; RBF-3 is exact per step, so only the set of hold steps the segmentation finds may differ
-(median within 0.02); RBF-2 replays at rate 1 − r exactly, but the slowed tail of the reach falls
-under the robot's still speed and is counted as hold, which drops the slowest steps (median within
-0.1). RBF-1 and RBF-6 shift the robot's event by whole steps, sized from the episode's own φ̂
-when the human's event is seen in time and otherwise from the prior of the other episodes
-(leave-one-out, as a study has it from its earlier normal runs). Where φ̂ equals the offline
-φ_nor the realised shift is within one step of the one the transform expected: it simulates the
-measurement on the streams seen so far, and only a performer step it has not seen yet can change
-the central-difference speed at the end of the hold.
-One step is 1/|φ_nor| of ratio, so the median ratio is asserted within one step at the median
-|φ_nor|.
+(median within 0.02); RBF-2 replays at rate 1 − r until the performer's reach is complete, then
+times the rest so that the simulated measurement gives r, which later steps rarely change (median
+within 0.02, the simulated ratio met exactly in nine episodes of ten). RBF-1 and RBF-6 shift the
+robot's event by whole steps, sized from the episode's own φ̂ when the human's event is seen in
+time and otherwise from the prior of the other episodes (leave-one-out, as a study has it from its
+earlier normal runs). Where φ̂ equals the offline φ_nor the realised shift is within one step of
+the one the transform expected: it simulates the measurement on the streams seen so far, and only
+a performer step it has not seen yet can change the central-difference speed at the end of the
+hold. One step is 1/|φ_nor| of ratio, so the median ratio is asserted within one step at the
+median |φ_nor|.
 """
 
 from __future__ import annotations
@@ -115,8 +115,12 @@ def test_realised_ratio_on_published_woz(published, rbf):
         assert abs(np.median(r) - R) <= 0.02
         assert np.mean(np.abs(r - R) <= 0.1) >= 0.75
     elif rbf == "RBF-2":
-        assert abs(np.median(r) - R) <= 0.1
-        assert np.all(r < R + 0.05)  # never faster than asked: slowing only removes slow steps
+        assert abs(np.median(r) - R) <= 0.02
+        assert np.mean(np.abs(r - R) <= 0.1) >= 0.75
+        # The replanned remainder was chosen by simulating the measurement; later performer steps
+        # (the hold the puppet then shows) can only rarely change it.
+        expected = np.array([info["expected_ratio"] for *_, info in rows])
+        assert np.mean(np.abs(r - expected) < 1e-9) >= 0.9
     else:
         nor_steps = np.array([nor for _, nor, *_ in rows]) / STEP_PERIOD
         exact = 0

@@ -31,13 +31,16 @@ same definition as the RBF itself.
   appears during the hold, the episode's own φ̂ sizes it instead (a longer hold only, never a
   shorter one: an overshoot is reported in ``info()``). Without a prior (a study's first episodes)
   the hold ends after ``max_pending_steps``, a safety bound, not a size.
-* **RBF-2, reach velocity.** The puppet replays the performer time-warped at rate ρ = 1 − r from
-  the reach trigger: the same path in ρ⁻¹ times the time, so the mean reach speed is ρ · φ_nor and
-  the ratio is r whatever the stream (joint targets are interpolated linearly between recorded
-  steps). Only slowing is possible online (a faster replay would need future performer steps).
-  Once the replay reaches the performer's hold it catches up: if the performer still holds, the
-  puppet follows it live again; if it has already withdrawn, the puppet replays the withdrawal
-  delayed from its last hold pose.
+* **RBF-2, reach velocity.** The puppet replays the performer time-warped from the reach trigger
+  (joint targets interpolated linearly between recorded steps): at rate ρ = 1 − r until the
+  performer's reach is complete (its hold has begun, so φ_nor is known), then the rest of the
+  path over the number of steps whose simulated measurement gives the puppet a mean reach speed
+  nearest (1 − r) φ_nor (``_replan``: a uniformly slowed reach would lose its slowest steps at
+  either end under the robot's still speed, and measure too fast). Only slowing is possible
+  online (a faster replay would need future performer steps). Once the replay reaches the
+  performer's hold it catches up: if the performer still holds, the puppet follows it live
+  again; if it has already withdrawn, the puppet replays the withdrawal delayed from its last
+  hold pose.
 * **RBF-3, bump position offset.** φ = mean distance between the human fist and the robot fist
   while both hold. While the performer's hand is away from home (beyond the robot's
   ``away_threshold``, the segmentation's excursion, which contains every hold step) and a human
@@ -81,11 +84,18 @@ from typing import Any
 
 import numpy as np
 
-from app.domain.segmentation import robot_hand_in_base_frame, segment, smooth, step_speed
+from app.domain.segmentation import (
+    path_speed,
+    robot_hand_in_base_frame,
+    segment,
+    smooth,
+    step_speed,
+)
 from app.domain.tasks.fistbump import FISTBUMP, HIPROLL, RWRISTYAW, FistBumpParams
 
 # joints (6,) -> (hand position (3,), hand orientation wx, wy, wz (3,)); the controller passes
-# its forward kinematics, so this module stays free of robot code.
+# its forward kinematics, so this module stays free of robot code. Rows (n, 6) -> (n, 3) where the
+# function is vectorised (the kinematic model is); otherwise it is called row by row.
 HandFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 RBF_IDS = tuple(f.id for f in FISTBUMP.rbfs)
@@ -330,6 +340,17 @@ class _HoldThenDelay(Diversion):
         return self.delay
 
 
+def _hands(hand: HandFn, joints: np.ndarray) -> np.ndarray:
+    """Hand positions (n, 3) of joint rows (n, 6): vectorised where ``hand`` is, else per row."""
+    try:
+        pos = np.asarray(hand(joints)[0], dtype=np.float64)
+    except (ValueError, IndexError, TypeError):
+        pos = None
+    if pos is not None and pos.shape == (len(joints), 3):
+        return pos
+    return np.stack([np.asarray(hand(q)[0], dtype=np.float64) for q in joints])
+
+
 def _walk_back(hand: np.ndarray, start: int, still_speed: float) -> int:
     """From ``start``, back over steps whose central-difference speed is not still."""
     speed = step_speed(hand) if len(hand) > 1 else np.zeros(1)
@@ -449,8 +470,16 @@ class SlowReach(Diversion):
     def reset(self) -> None:
         super().reset()
         self.trigger: int | None = None
+        self.s = 0.0  # the performer step the puppet replays now (fractional)
+        self.plan: tuple[float, float, int, int] | None = None  # (s0, s_end, steps, from step)
         self.lag: int | None = None  # after catching up: None = live, else replay lag
         self.caught_up = False
+        self._out_hand: list[np.ndarray] = []  # the puppet's hand, step by step
+
+    def step(self, performer: np.ndarray, human_hand: np.ndarray | None = None) -> np.ndarray:
+        out = super().step(performer, human_hand)
+        self._out_hand.append(np.asarray(self.hand(out)[0], dtype=np.float64))
+        return out
 
     def _interp(self, s: float) -> np.ndarray:
         i = int(math.floor(s))
@@ -463,12 +492,19 @@ class SlowReach(Diversion):
             if not self._moved():
                 return q
             self.trigger = self.t
+            self.s = float(self.t - 1)
             self.events.update(trigger_step=self.t, rate=self.rate)
         if self.caught_up:
             return q if self.lag is None else self._perf[self.t - self.lag]
-        s = (self.trigger - 1) + self.rate * (self.t - self.trigger + 1)
         seg = self._robot_seg()
-        if seg.hold_start is not None and s >= seg.hold_start:
+        if self.plan is None and seg.reach_start is not None and seg.hold_start is not None:
+            self._replan(seg)
+        if self.plan is not None:
+            s0, s_end, n, t0 = self.plan
+            self.s = min(s_end, s0 + (s_end - s0) * (self.t - t0 + 1) / n)
+        else:
+            self.s += self.rate
+        if seg.hold_start is not None and self.s >= seg.hold_start:
             self.caught_up = True
             self.events.update(caught_up_step=self.t)
             if seg.hold_end is None:
@@ -476,7 +512,51 @@ class SlowReach(Diversion):
             self.lag = self.t - (seg.hold_end - 1)
             self.events.update(withdraw_lag_steps=self.lag)
             return self._perf[self.t - self.lag]
-        return self._interp(s)
+        return self._interp(self.s)
+
+    def _replan(self, seg) -> None:
+        """Once the performer's reach is complete, time the rest of the puppet's to hit r.
+
+        The performer's reach speed v_nor is known now, and so is the puppet's stream so far.
+        The RBF measures the mean speed over the reach *as the segmentation finds it*, and a
+        uniformly slowed reach loses its slowest steps at either end under the still speed, which
+        makes the measured speed too high. So the remaining path is replayed over the number of
+        steps n whose simulated puppet stream (the stream so far, the rest of the path at a
+        uniform rate over n steps, then the hold) the segmentation measures nearest to
+        (1 − r) v_nor.
+        """
+        p = self.params.features
+        v_nor = path_speed(seg.smoothed, seg.reach_start, seg.hold_start, p.step_period)
+        target = (1.0 - self.r) * v_nor
+        s0, s_end = self.s, float(seg.hold_start)
+        perf = np.asarray(self._perf)
+        past = np.asarray(self._out_hand)
+        hold = np.repeat(np.asarray(self._hand)[seg.hold_start : seg.hold_start + 1],
+                         p.robot.min_hold_steps + 2, axis=0)  # fmt: skip
+        best: tuple[float, int, float] | None = None
+        longest = int(math.ceil(2.0 * max(s_end - s0, 0.0) / self.rate)) + 3
+        counts = np.arange(1, longest + 1)
+        # Every candidate's replay points, through the forward kinematics in one call.
+        ss = np.concatenate([s0 + (s_end - s0) * np.arange(1, n + 1) / n for n in counts])
+        i = np.floor(ss).astype(int)
+        f = (ss - i)[:, None]
+        qs = clamp_joints((1.0 - f) * perf[i] + f * perf[np.minimum(i + 1, self.t)])
+        points = np.split(_hands(self.hand, qs), np.cumsum(counts)[:-1])
+        for n, path in zip(counts.tolist(), points, strict=True):
+            hyp = np.concatenate([past, path, hold])
+            sim = segment(hyp, p.robot)
+            if sim.reach_start is None or sim.hold_start is None:
+                continue
+            if sim.hold_start <= sim.reach_start:
+                continue
+            v = path_speed(sim.smoothed, sim.reach_start, sim.hold_start, p.step_period)
+            if best is None or abs(v - target) < best[0]:
+                best = (abs(v - target), n, v)
+        if best is None:
+            return  # keep the uniform rate
+        self.plan = (s0, s_end, best[1], self.t)
+        self.events.update(replan_step=self.t, planned_steps=best[1],
+                           expected_ratio=1.0 - best[2] / v_nor if v_nor > 0 else None)  # fmt: skip
 
 
 class OffsetPosition(Diversion):
