@@ -136,6 +136,16 @@ def test_delay_diversion_is_sized_with_the_study_prior(controller, imported_db, 
     with imported_db.read() as s:
         stored = s.get(Episode, eid).mode_info
     assert stored["diversion"] == info
+    # ... and goes out with the csv export, for the manipulation check elsewhere.
+    import io
+    import zipfile
+
+    from app.services.exporter import export_study
+
+    blob = b"".join(export_study(imported_db, src.study_id, "csv"))
+    episodes = json.loads(zipfile.ZipFile(io.BytesIO(blob)).read("episodes.json"))
+    (row,) = [e for e in episodes if e["episode_id"] == eid]
+    assert row["mode_info"]["diversion"]["phi_prior_steps"] == want.phi_prior_steps
     assert httpx.get(controller + "/state").json()["robot_health"] == {}  # the simulator
 
 

@@ -134,7 +134,18 @@ def test_csv_export_is_one_tidy_table(imported_db):
     blob = b"".join(export_study(imported_db, sid, "csv"))
     with zipfile.ZipFile(io.BytesIO(blob)) as z:
         text = z.read("steps.csv").decode()
+        episodes_raw = z.read("episodes.json")
         manifest = json.loads(z.read("manifest.json"))
+    episodes = json.loads(episodes_raw)
+    assert len(episodes) == 48
+    assert {"episode_id", "condition", "flags", "mode_info"} <= set(episodes[0])
+    assert all(e["mode_info"] is None for e in episodes)  # imported, not recorded here
+    assert manifest["files"][1] == {
+        "path": "episodes.json",
+        "rows": 48,
+        "bytes": len(episodes_raw),
+        "sha256": hashlib.sha256(episodes_raw).hexdigest(),
+    }
     lines = text.splitlines()
     header = lines[0].split(",")
     assert header[:12] == [

@@ -280,7 +280,16 @@ def _csv(db: Database, study_id: int, kind: str) -> Iterator[bytes | _Zip]:
             rows += 1
 
         emit(header)
+        episodes: list[dict] = []
         for info, arrays in iter_study_episodes(s, study_id):
+            episodes.append({
+                "episode_id": info.id, "participant": info.participant_code,
+                "condition": info.condition, "n_steps": info.n_steps,
+                "step_period": info.step_period, "content_hash": info.content_hash,
+                "incomplete": info.incomplete, "excluded": info.excluded,
+                "excluded_reason": info.excluded_reason, "flags": info.flags,
+                "source": info.source, "mode_info": info.mode_info,
+            })  # fmt: skip
             meta = [
                 info.study_id,
                 kind,
@@ -306,6 +315,12 @@ def _csv(db: Database, study_id: int, kind: str) -> Iterator[bytes | _Zip]:
                 emit(cells)
             yield z.sink.take()
     z.manifest.append({"path": name, "rows": rows - 1, "bytes": size, "sha256": digest.hexdigest()})
+    # Per-episode facts the step table cannot hold: flags, exclusion reasons, and what the
+    # controller's mode chose (a diversion's sizes and prior), for the manipulation check.
+    data = json.dumps(episodes, indent=1).encode()
+    z.zf.writestr("episodes.json", data)
+    z.manifest.append({"path": "episodes.json", "rows": len(episodes), "bytes": len(data),
+                       "sha256": hashlib.sha256(data).hexdigest()})  # fmt: skip
     yield z.sink.take()
 
 
