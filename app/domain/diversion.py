@@ -340,15 +340,28 @@ class _HoldThenDelay(Diversion):
         return self.delay
 
 
-def _hands(hand: HandFn, joints: np.ndarray) -> np.ndarray:
-    """Hand positions (n, 3) of joint rows (n, 6): vectorised where ``hand`` is, else per row."""
+def hand_poses(hand: HandFn, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Hand positions and orientations (n, 3) each of joint rows (n, 6).
+
+    Vectorised where ``hand`` is (the kinematic model is), else called row by row.
+    """
+    q = np.asarray(joints, dtype=np.float64)
     try:
-        pos = np.asarray(hand(joints)[0], dtype=np.float64)
+        pos, ori = (np.asarray(x, dtype=np.float64) for x in hand(q))
     except (ValueError, IndexError, TypeError):
-        pos = None
-    if pos is not None and pos.shape == (len(joints), 3):
-        return pos
-    return np.stack([np.asarray(hand(q)[0], dtype=np.float64) for q in joints])
+        pos = ori = None
+    if pos is not None and pos.shape == ori.shape == (len(q), 3):
+        return pos, ori
+    rows = [hand(row) for row in q]
+    return np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
+
+
+def robot_stream_arrays(joints: np.ndarray, human_hand: np.ndarray, hand: HandFn) -> dict:
+    """The arrays an RBF is computed from, for a robot joint stream with its forward kinematics."""
+    q = np.asarray(joints, dtype=np.float64)
+    pos, ori = hand_poses(hand, q)
+    return {"human_hand": np.asarray(human_hand, dtype=np.float64), "joints": q,
+            "robot_hand": pos, "robot_ori": ori}  # fmt: skip
 
 
 def _walk_back(hand: np.ndarray, start: int, still_speed: float) -> int:
@@ -541,7 +554,7 @@ class SlowReach(Diversion):
         i = np.floor(ss).astype(int)
         f = (ss - i)[:, None]
         qs = clamp_joints((1.0 - f) * perf[i] + f * perf[np.minimum(i + 1, self.t)])
-        points = np.split(_hands(self.hand, qs), np.cumsum(counts)[:-1])
+        points = np.split(hand_poses(self.hand, qs)[0], np.cumsum(counts)[:-1])
         for n, path in zip(counts.tolist(), points, strict=True):
             hyp = np.concatenate([past, path, hold])
             sim = segment(hyp, p.robot)
@@ -694,10 +707,7 @@ def reference_phi(
 
     p = params or DiversionParams()
     q = clamp_joints(np.asarray(performer, dtype=np.float64))
-    poses = [hand(row) for row in q]
-    arrays = {"human_hand": np.asarray(human_hand, dtype=np.float64), "joints": q,
-              "robot_hand": np.stack([x[0] for x in poses]),
-              "robot_ori": np.stack([x[1] for x in poses])}  # fmt: skip
+    arrays = robot_stream_arrays(q, human_hand, hand)
     value = compute_features("fistbump", arrays, [rbf], p.features)[rbf].value
     phi = None if value is None else round(value / p.features.step_period, 6)
     return pending_at_trigger(rbf, q, human_hand, hand, p), phi

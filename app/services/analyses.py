@@ -381,6 +381,7 @@ def within_run_check(episodes: list[LoadedEpisode], task, params) -> dict[str, A
     from everything else that differs between two runs. Imported runs have no performer stream.
     """
     from app.controller.kinematics import clamp, hand_pose
+    from app.domain.diversion import robot_stream_arrays
 
     rows: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for e in episodes:
@@ -391,9 +392,7 @@ def within_run_check(episodes: list[LoadedEpisode], task, params) -> dict[str, A
             continue
         values = {}
         for name, q in (("performer", clamp(a["performer_joints"])), ("puppet", a["joints"])):
-            pos, ori = hand_pose(q)
-            arrays = {"human_hand": a["human_hand"], "joints": q, "robot_hand": pos,
-                      "robot_ori": ori}  # fmt: skip
+            arrays = robot_stream_arrays(q, a["human_hand"], hand_pose)
             values[name] = task.feature(rbf).compute(arrays, params)
         nor, div = values["performer"], values["puppet"]
         row: dict[str, Any] = {"episode_id": e.info.id, "subject": e.label,
