@@ -231,6 +231,18 @@ def stop_process(proc) -> None:
         proc.kill()
 
 
+# Debian's Chromium for the page tests (Playwright drives it, no downloaded browser).
+CHROMIUM = Path(os.environ.get("APP_TEST_CHROMIUM", "/usr/bin/chromium"))
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+]
+
+
 def replay_and_trial(database, condition: str, study_id: int | None = None, pick=None):
     """A stored episode of ``condition`` to replay and a new trial in its section: (episode, trial).
 

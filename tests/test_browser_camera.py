@@ -6,11 +6,9 @@ One test drives the real page in Debian's Chromium with a fake camera fed by the
 from __future__ import annotations
 
 import json
-import os
 import statistics
 import threading
 import time
-from pathlib import Path
 
 import cv2
 import httpx
@@ -24,7 +22,7 @@ from app.controller.browser_camera import TAKEN_OVER, BrowserCamera
 from app.controller.pose import PoseEstimator, PoseSample
 from app.controller.robot import FakeClock
 from app.storage.models import Step
-from tests.conftest import replay_and_trial, start_controller
+from tests.conftest import CHROMIUM, CHROMIUM_ARGS, replay_and_trial, start_controller
 from tests.test_pose import _frame_640x480, astronaut, pose_model  # noqa: F401 - fixtures
 
 MAX_AGE_S = 0.25
@@ -255,14 +253,8 @@ def test_episode_records_browser_poses(browser_controller, imported_db, person_j
 
 # -- the real page in Chromium --------------------------------------------------------------
 
-CHROMIUM = Path(os.environ.get("APP_TEST_CHROMIUM", "/usr/bin/chromium"))
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
+CAMERA_ARGS = [
+    *CHROMIUM_ARGS,
     "--use-fake-ui-for-media-stream",
     # The file below is the fake camera only when fake devices replace the real ones.
     "--use-fake-device-for-media-stream",
@@ -277,7 +269,7 @@ def test_camera_page_in_chromium(browser_controller, person_jpeg, tmp_path):
     # Chromium's fake camera plays an MJPEG file: concatenated JPEG frames.
     video = tmp_path / "astronaut.mjpeg"
     video.write_bytes(person_jpeg * 20)
-    args = [*CHROMIUM_ARGS, f"--use-file-for-fake-video-capture={video}"]
+    args = [*CAMERA_ARGS, f"--use-file-for-fake-video-capture={video}"]
     errors: list[str] = []
     with sync_api.sync_playwright() as p:
         browser = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=args)

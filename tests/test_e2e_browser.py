@@ -23,6 +23,8 @@ from sqlalchemy import func, select
 
 from app.storage.models import Episode, Rating
 from tests.conftest import (
+    CHROMIUM,
+    CHROMIUM_ARGS,
     ROOT,
     TEST_PASSWORD,
     _free_port,
@@ -33,15 +35,6 @@ from tests.conftest import (
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
 
-CHROMIUM = Path(os.environ.get("APP_TEST_CHROMIUM", "/usr/bin/chromium"))
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
 ARTIFACTS = ROOT / "test-artifacts"
 USERNAME = "e2e-experimenter"
 # Generous for a loaded 2-core machine; one episode is 60 steps of 50 ms.

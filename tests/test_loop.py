@@ -32,14 +32,10 @@ from app.domain.study import episode_hash
 from app.storage.models import (
     STEP_ARRAYS,
     Episode,
-    Participant,
-    Section,
     Step,
-    Study,
-    StudySession,
-    Trial,
 )
 from app.storage.repo import episode_arrays
+from tests.conftest import make_trial as conftest_make_trial
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -56,21 +52,7 @@ def woz(published, subject: int = 2):
 
 
 def make_trial(db) -> int:
-    with db.write() as s:
-        study = Study(name="controller test", kind="evaluation")
-        part = Participant(code=f"P{time.monotonic_ns() % 10**8}")
-        s.add_all([study, part])
-        s.flush()
-        sess = StudySession(study_id=study.id, participant_id=part.id)
-        s.add(sess)
-        s.flush()
-        sec = Section(session_id=sess.id, position=1, condition="wizard_of_oz")
-        s.add(sec)
-        s.flush()
-        trial = Trial(section_id=sec.id, position=1)
-        s.add(trial)
-        s.flush()
-        return trial.id
+    return conftest_make_trial(db, code=f"P{time.monotonic_ns() % 10**8}")[1]
 
 
 def sim_loop(published, clock, config=None, subject=2):
