@@ -87,11 +87,23 @@ def cmd_load_demo(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from app.services.exporter import ExportError, export_study
+    import getpass
+
+    from app.services.exporter import ExportError, ExportOptions, export_study
+    from app.services.verify import HEADS_LOG
 
     out = Path(args.out)
+    if not args.study.isdigit():
+        raise UsageError(f"study: expected a study id (a whole number), got {args.study!r}")
+    if args.demographics and args.format != "csv":
+        raise UsageError("--demographics: only the csv format can include them")
+    opts = ExportOptions(
+        actor=f"cli:{getpass.getuser()}",
+        include_demographics=args.demographics,
+        heads_log=get_settings().data_dir / HEADS_LOG,
+    )
     try:
-        stream = export_study(_db(), int(args.study), args.format)
+        stream = export_study(_db(), int(args.study), args.format, opts)
     except ExportError as e:
         raise UsageError(str(e)) from None
     tmp = out.with_suffix(out.suffix + ".part")
@@ -100,6 +112,17 @@ def cmd_export(args: argparse.Namespace) -> int:
             f.write(chunk)
     tmp.replace(out)
     print(f"wrote {out} ({out.stat().st_size} bytes)")
+    return 0
+
+
+def cmd_import_export(args: argparse.Namespace) -> int:
+    from app.services.csv_import import CsvImportError, import_csv_export
+
+    try:
+        summary = import_csv_export(_db(), Path(args.file))
+    except CsvImportError as e:
+        raise UsageError(str(e)) from None
+    print(summary.line())
     return 0
 
 
@@ -248,20 +271,28 @@ def _demo_admin(db) -> None:
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
-    from app.services.verify import verify_database, verify_export
+    from app.services.verify import HEADS_LOG, check_database, verify_export, write_head
 
-    problems = verify_database(_db())
+    db = _db()
+    heads = get_settings().data_dir / HEADS_LOG
+    rep = check_database(db, expect=args.expect or [], heads_log=heads)
+    problems = list(rep.problems)
     for f in args.exports:
-        problems += verify_export(Path(f))
+        problems += verify_export(Path(f), db)
+    head = f"event {rep.head[0]} {rep.head[1]}" if rep.head else "empty chain"
     if problems:
         print(f"error: {problems[0]}", file=sys.stderr)
         for p in problems[1:]:
             print(f"  also: {p}", file=sys.stderr)
+        print(f"audit head: {head}", file=sys.stderr)
         return 2
+    write_head(heads, rep.head, "verify", rep.chain_id)
     print(
-        "audit chain intact, every episode matches its content hash"
+        f"audit chain intact ({rep.events} events, {rep.rows} rows vouched for), every episode "
+        "matches its content hash"
         + (f", {len(args.exports)} export manifest(s) match" if args.exports else "")
     )
+    print(f"audit head: {head} (note it down; check later with verify --expect HASH)")
     return 0
 
 
@@ -292,14 +323,25 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("data_dir", help="folder holding human_feature_experiment/ and the others")
     sp.set_defaults(func=cmd_import_published)
 
+    sp = sub.add_parser(
+        "import-export", help="re-import a study from this platform's csv export (a new study)"
+    )
+    sp.add_argument("file", help="the csv export zip")
+    sp.set_defaults(func=cmd_import_export)
+
     sp = sub.add_parser("load-demo", help="import the bundled published data if the db is empty")
     sp.add_argument("--force", action="store_true", help="import even if studies exist")
     sp.set_defaults(func=cmd_load_demo)
 
     sp = sub.add_parser("export", help="export a study as a zip")
     sp.add_argument("study", help="study id")
-    sp.add_argument("--format", default="published", choices=["published", "csv"])
+    sp.add_argument("--format", default="published")
     sp.add_argument("--out", required=True)
+    sp.add_argument(
+        "--demographics",
+        action="store_true",
+        help="csv only: add demographics.csv (age band, gender, robot experience)",
+    )
     sp.set_defaults(func=cmd_export)
 
     sp = sub.add_parser(
@@ -316,6 +358,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("verify", help="check the audit chain, episode hashes, export manifests")
     sp.add_argument("exports", nargs="*", help="export zips to check against their manifests")
+    sp.add_argument(
+        "--expect",
+        action="append",
+        metavar="HEAD",
+        help="an audit head hash written down earlier; it must still be in the chain",
+    )
     sp.set_defaults(func=cmd_verify)
 
     sp = sub.add_parser("train-bc", help="train a behavioural-cloning policy (progress bar)")

@@ -244,8 +244,12 @@ def test_exports_never_carry_demographics(imported_db, client_for):
     )
     for study in (sid, 1):
         for fmt in ("published", "csv"):
-            blob = c.get(f"/api/studies/{study}/export", params={"format": fmt}).content
-            with zipfile.ZipFile(io.BytesIO(blob)) as z:
+            r = c.get(f"/api/studies/{study}/export", params={"format": fmt})
+            if study == sid and fmt == "published":
+                # Nothing recorded yet: the published layout holds recordings only.
+                assert r.status_code == 422
+                continue
+            with zipfile.ZipFile(io.BytesIO(r.content)) as z:
                 for name in z.namelist():
                     data = z.read(name)
                     assert b"UNIQUE-AGE-BAND" not in data and b"UNIQUE-GENDER" not in data

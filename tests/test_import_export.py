@@ -140,7 +140,8 @@ def test_csv_export_is_one_tidy_table(imported_db):
     assert len(episodes) == 48
     assert {"episode_id", "condition", "flags", "mode_info"} <= set(episodes[0])
     assert all(e["mode_info"] is None for e in episodes)  # imported, not recorded here
-    assert manifest["files"][1] == {
+    files = {f["path"]: f for f in manifest["files"]}
+    assert files["episodes.json"] == {
         "path": "episodes.json",
         "rows": 48,
         "bytes": len(episodes_raw),
@@ -163,7 +164,7 @@ def test_csv_export_is_one_tidy_table(imported_db):
         "t",
     ]
     assert len(lines) - 1 == 48 * 60
-    assert manifest["files"][0] == {
+    assert files["steps.csv"] == {
         "path": "steps.csv",
         "rows": 48 * 60,
         "bytes": len(text.encode()),

@@ -38,6 +38,7 @@ def test_questionnaire_walk(imported_db, client_for):
         "id": item,
         "left": "Dislike",
         "right": "Like",
+        "reversed": False,
     }
     bad = tab.post(
         f"/api/tablet/{tok}/answers",

@@ -28,7 +28,15 @@ from sqlalchemy.exc import InterfaceError, OperationalError
 
 from app.domain.study import episode_hash
 from app.storage.db import Database
-from app.storage.models import STEP_ARRAYS, Episode, Section, Step, StudySession, Trial
+from app.storage.models import (
+    STEP_ARRAYS,
+    Episode,
+    Section,
+    Step,
+    StudySession,
+    Trial,
+    utcnow,
+)
 from app.storage.repo import episode_arrays
 
 CONTROLLER_SOURCE = "controller"
@@ -198,6 +206,7 @@ class EpisodeRecorder:
                 ep.n_steps = len(arrays["t"])
                 ep.content_hash = out["digest"]
                 ep.incomplete = False
+                ep.ended_at = utcnow()
                 if mode_info is not None:
                     ep.mode_info = json_safe(mode_info)
 
@@ -211,6 +220,7 @@ class EpisodeRecorder:
             ep = s.get(Episode, self.episode_id)
             ep.flags = [*(ep.flags or []), reason]
             ep.incomplete = True
+            ep.ended_at = utcnow()
             if mode_info is not None:
                 ep.mode_info = json_safe(mode_info)
 

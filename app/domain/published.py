@@ -21,6 +21,12 @@ RECORDING_FILES: dict[str, tuple[int, str]] = {
     "robot_hand_position_trajectories.csv": (3, "robot_hand"),
     "robot_hand_ori_trajectories.csv": (3, "robot_ori"),
 }
+# Outcome files the platform's published export adds beside the trajectories (not in the
+# authors' release): one row per rating of an episode in that folder, and per subject one row
+# per questionnaire answer.
+RATINGS_FILE = "ratings.csv"
+QUESTIONNAIRE_FILE = "questionnaire.csv"
+OUTCOME_FILES = (RATINGS_FILE, QUESTIONNAIRE_FILE)
 FIELD_TO_FILE = {field: name for name, (_, field) in RECORDING_FILES.items()}
 
 HUMAN_FEATURE = "human_feature_experiment"

@@ -15,6 +15,8 @@ class Item:
     id: str  # stored as Rating.item, e.g. "godspeed_likeability.1"
     left: str  # anchor at scale_min
     right: str  # anchor at scale_max
+    # Scored in reverse (scale_max means the negative pole); none of the Godspeed items is.
+    reversed: bool = False
 
 
 @dataclass(frozen=True)
@@ -25,6 +27,9 @@ class Block:
     scale_min: int
     scale_max: int
     items: tuple[Item, ...]
+    # Bumped whenever an item's wording, order or scale changes, so an export says which text
+    # a participant answered.
+    version: str = "1"
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -14,13 +14,27 @@ import json
 import zipfile
 from collections import defaultdict
 from collections.abc import Iterator
+from dataclasses import dataclass
 from datetime import UTC, datetime
+from pathlib import Path
 
 import numpy as np
+from sqlalchemy import func, select
 
 from app.domain import published as fmt
+from app.services import export_schema as xs
+from app.services import outcomes
+from app.storage import audit
 from app.storage.db import Database
-from app.storage.models import Study
+from app.storage.models import (
+    Demographics,
+    Episode,
+    Participant,
+    Section,
+    Study,
+    StudySession,
+    Trial,
+)
 from app.storage.repo import EpisodeInfo, iter_study_episodes, list_episodes, load_step_arrays
 
 FORMATS = ("published", "csv")
@@ -47,10 +61,21 @@ COLUMN_NAMES = {
     "robot_ori": ["robot_hand_wx", "robot_hand_wy", "robot_hand_wz"],
 }
 OPTIONAL_JOINT_ARRAYS = ("command", "performer_joints")
+# The published layout's outcome files (README: "The published export").
+PUBLISHED_RATING_COLUMNS = [
+    "episode_index", "condition", "item", "value", "scale_min", "scale_max", "submitted_at",
+    "source", "source_ref", "client_request_id", "episode_excluded", "participant",
+]  # fmt: skip
+PUBLISHED_ANSWER_COLUMNS = [
+    "block", "item", "item_version", "reversed", "value", "scale_min", "scale_max",
+    "submitted_at", "source", "source_ref", "client_request_id", "participant",
+]  # fmt: skip
 
 
 class ExportError(ValueError):
-    pass
+    def __init__(self, detail: str, status: int = 422) -> None:
+        super().__init__(detail)
+        self.status = status
 
 
 class _Sink(io.RawIOBase):
@@ -107,25 +132,79 @@ class _Zip:
         return self.sink.take()
 
 
-def export_study(db: Database, study_id: int, format: str) -> Iterator[bytes]:
-    """Yields the zip's bytes. Raises ExportError before the first byte if it cannot start."""
+@dataclass
+class ExportOptions:
+    actor: str = "cli"
+    # Demographics stay out unless an admin asks; the manifest records the choice.
+    include_demographics: bool = False
+    # Where the audit head is written down outside the database (see services.verify).
+    heads_log: Path | None = None
+
+
+def export_study(
+    db: Database, study_id: int, format: str, options: ExportOptions | None = None
+) -> Iterator[bytes]:
+    """Yields the zip's bytes. Raises ExportError before the first byte if it cannot start.
+
+    The export itself is an audit event (who took which participant data out, with or
+    without demographics); the manifest records the chain head that event made.
+    """
+    opts = options or ExportOptions()
     if format not in FORMATS:
         raise ExportError(f"unknown export format {format!r}; use one of {', '.join(FORMATS)}")
     with db.read() as s:
         study = s.get(Study, study_id)
         if study is None:
-            raise ExportError(f"study {study_id} not found")
-        meta = {
-            "study": {"id": study.id, "name": study.name, "kind": study.kind, "task": study.task},
-            "format": format,
-            "exported_at": datetime.now(UTC).isoformat(),
+            raise ExportError(f"study {study_id} not found", status=404)
+        n_sessions = s.scalar(
+            select(func.count(StudySession.id)).where(StudySession.study_id == study_id)
+        )
+        n_complete = s.scalar(
+            select(func.count(Episode.id)).where(
+                Episode.study_id == study_id, Episode.incomplete.is_(False)
+            )
+        )
+        if not n_sessions:
+            raise ExportError(f"study {study_id} is empty: no participant has a session yet")
+        if format == "published" and not n_complete:
+            raise ExportError(
+                f"study {study_id} has no complete episode: the published layout holds "
+                "recordings only (use format csv)"
+            )
+        study_meta = {
+            "id": study.id,
+            "name": study.name,
+            "kind": study.kind,
+            "task": study.task,
+            "source": study.source,
+            "config": dict(study.config or {}),
         }
-        config = dict(study.config or {})
-        kind = study.kind
+    with db.write() as s:
+        audit.record(
+            s,
+            opts.actor,
+            "export",
+            f"study:{study_id}",
+            {"format": format, "demographics": opts.include_demographics},
+        )
+    with db.read() as s:
+        head = audit.head(s)
+        chain = audit.chain_id(s)
+    from app.services.verify import write_head
+
+    write_head(opts.heads_log, head, f"export of study {study_id} ({format})", chain)
+    meta = {
+        "study": {k: study_meta[k] for k in ("id", "name", "kind", "task")},
+        "format": format,
+        "exported_at": datetime.now(UTC).isoformat(),
+        "exported_by": opts.actor,
+        "demographics_included": opts.include_demographics,
+        "audit": {"chain_id": chain, "head_event_id": head[0], "head_hash": head[1]},
+    }
     gen = (
-        _published(db, study_id, kind, config)
+        _published(db, study_id, study_meta["kind"], study_meta["config"])
         if format == "published"
-        else _csv(db, study_id, kind)
+        else _csv(db, study_meta, opts)
     )
     return _with_meta(gen, meta)
 
@@ -166,6 +245,14 @@ def _published(db: Database, study_id: int, kind: str, config: dict) -> Iterator
     folders: dict[str, list[EpisodeInfo]] = defaultdict(list)
     for info in infos:
         folders[_folder(root, kind, info, numbers[info.participant_id])].append(info)
+    with db.read() as s:
+        ratings: dict[int, list[outcomes.RatingRow]] = defaultdict(list)
+        for r in outcomes.rating_rows(s, study_id):
+            ratings[r.episode_id].append(r)
+        answers: dict[str, list[outcomes.AnswerRow]] = defaultdict(list)
+        for a in outcomes.answer_rows(s, study_id):
+            answers[a.participant].append(a)
+    subject_folder: dict[str, str] = {}
     for folder, eps in sorted(folders.items()):
         eps.sort(key=lambda x: (x.section_position, x.trial_position, x.id))
         with db.read() as s:
@@ -173,6 +260,28 @@ def _published(db: Database, study_id: int, kind: str, config: dict) -> Iterator
         for name, (_, field) in fmt.RECORDING_FILES.items():
             text = fmt.format_recording([arrays[e.id][field] for e in eps]).encode()
             yield z.add(f"{folder}/{name}", text, rows=text.count(b"\n"))
+        # The outcome beside the trajectories: each rating names its episode by its index in
+        # this folder's files.
+        rows = [
+            {**r.to_dict(), "episode_index": i}
+            for i, e in enumerate(eps)
+            for r in ratings.get(e.id, [])
+        ]
+        if rows:
+            yield z.add(
+                f"{folder}/{fmt.RATINGS_FILE}",
+                _table_bytes(PUBLISHED_RATING_COLUMNS, rows),
+                rows=len(rows),
+            )
+        code = eps[0].participant_code
+        # RBF and evaluation folders sit in the subject's folder; HBF ones are the subject's.
+        subject_folder.setdefault(
+            code, folder if kind == "hbf_collection" else folder.rsplit("/", 1)[0]
+        )
+    for code, rows in sorted(answers.items()):
+        if code in subject_folder:
+            data = _table_bytes(PUBLISHED_ANSWER_COLUMNS, [a.to_dict() for a in rows])
+            yield z.add(f"{subject_folder[code]}/{fmt.QUESTIONNAIRE_FILE}", data, rows=len(rows))
     for name, rows in _order_lists(kind, infos, numbers, config).items():
         text = fmt.format_int_table(rows).encode()
         yield z.add(f"{root}/{name}.csv", text, rows=len(rows))
@@ -241,32 +350,60 @@ def _merge(planned: list[list[int]] | None, actual: dict[int, list[int]]) -> lis
     return rows
 
 
-def _csv(db: Database, study_id: int, kind: str) -> Iterator[bytes | _Zip]:
+def _cell(v) -> str:
+    """One CSV cell in the export's conventions (export_schema's docstring)."""
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "1" if v else "0"
+    if isinstance(v, float | np.floating):
+        return repr(float(v)) if np.isfinite(v) else ""
+    if isinstance(v, int | np.integer):
+        return str(int(v))
+    if isinstance(v, datetime):
+        return audit.as_utc(v).replace(microsecond=0).strftime("%Y-%m-%dT%H:%M:%SZ")
+    if isinstance(v, dict | list):
+        return neutralise(json.dumps(v, sort_keys=True, separators=(",", ":")))
+    return neutralise(str(v))
+
+
+def _iso_cell(at: str | None) -> datetime | None:
+    return datetime.fromisoformat(at) if at else None
+
+
+def _table_bytes(header: list[str], rows: list[dict]) -> bytes:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for r in rows:
+        w.writerow([_cell(r.get(h)) for h in header])
+    return buf.getvalue().encode()
+
+
+def _mode(condition: str) -> tuple[str, str | None]:
+    mode, _, rest = condition.partition(":")
+    return mode, (rest if rest.startswith("RBF-") else None)
+
+
+def _csv(db: Database, study: dict, opts: ExportOptions) -> Iterator[bytes | _Zip]:
+    from app.services.analyses import AnalysisSettings, _task_params
+
     z = _Zip()
     yield z
-    header = [
-        "study_id",
-        "study_kind",
-        "participant",
-        "session_id",
-        "section_position",
-        "condition",
-        "block",
-        "trial",
-        "episode_id",
-        "episode_excluded",
-        "episode_incomplete",
-        "t",
-        "timestamp",
-    ]
-    for f in ("observation", "human_hand", "joints", "robot_hand", "robot_ori"):
-        header += COLUMN_NAMES[f]
-    for f in OPTIONAL_JOINT_ARRAYS:
-        header += [f"{f}_{j}" for j in COLUMN_NAMES["joints"]]
-    name = "steps.csv"
+    study_id, kind, config = study["id"], study["kind"], study["config"]
+    task, params = _task_params(study["task"], AnalysisSettings())
+    settings_json = json.dumps(
+        params.to_dict() if hasattr(params, "to_dict") else {}, sort_keys=True
+    )
+    features = task.hbfs + task.rbfs
+    steps_t = xs.BY_NAME["steps"]
+    header = steps_t.header
+    name = steps_t.path
     digest = hashlib.sha256()
     rows = 0
     size = 0
+    infos: list[EpisodeInfo] = []
+    feature_rows: list[dict] = []
     with db.read() as s, z.zf.open(name, "w", force_zip64=True) as out:
 
         def emit(cells: list) -> None:
@@ -280,16 +417,8 @@ def _csv(db: Database, study_id: int, kind: str) -> Iterator[bytes | _Zip]:
             rows += 1
 
         emit(header)
-        episodes: list[dict] = []
         for info, arrays in iter_study_episodes(s, study_id):
-            episodes.append({
-                "episode_id": info.id, "participant": info.participant_code,
-                "condition": info.condition, "n_steps": info.n_steps,
-                "step_period": info.step_period, "content_hash": info.content_hash,
-                "incomplete": info.incomplete, "excluded": info.excluded,
-                "excluded_reason": info.excluded_reason, "flags": info.flags,
-                "source": info.source, "mode_info": info.mode_info,
-            })  # fmt: skip
+            infos.append(info)
             meta = [
                 info.study_id,
                 kind,
@@ -313,15 +442,180 @@ def _csv(db: Database, study_id: int, kind: str) -> Iterator[bytes | _Zip]:
                 for f in OPTIONAL_JOINT_ARRAYS:
                     cells += _cells(arrays[f], i, 6)
                 emit(cells)
+            feature_rows += _feature_rows(info, arrays, features, params, settings_json)
             yield z.sink.take()
     z.manifest.append({"path": name, "rows": rows - 1, "bytes": size, "sha256": digest.hexdigest()})
-    # Per-episode facts the step table cannot hold: flags, exclusion reasons, and what the
-    # controller's mode chose (a diversion's sizes and prior), for the manipulation check.
-    data = json.dumps(episodes, indent=1).encode()
-    z.zf.writestr("episodes.json", data)
-    z.manifest.append({"path": "episodes.json", "rows": len(episodes), "bytes": len(data),
-                       "sha256": hashlib.sha256(data).hexdigest()})  # fmt: skip
-    yield z.sink.take()
+
+    with db.read() as s:
+        sessions, trials = _sessions_and_trials(s, study_id, config, infos)
+        ratings = outcomes.rating_rows(s, study_id)
+        answers = outcomes.answer_rows(s, study_id)
+        demographics = _demographics(s, study_id) if opts.include_demographics else None
+    r_div = config.get("r_div")
+    episodes = [
+        {
+            **info.to_dict(),
+            "episode_id": info.id,
+            "participant": info.participant_code,
+            "trial": info.trial_position,
+            "mode": _mode(info.condition)[0],
+            "rbf": _mode(info.condition)[1],
+            "r_div": r_div if info.condition.startswith("diversion:") else None,
+            "started_at": info.created_at,
+            "complete": not info.incomplete,
+            "flags": ";".join(info.flags),
+            "content_sha256": info.content_hash,
+        }
+        for info in infos
+    ]
+    wide = outcomes.participant_condition_means(ratings)
+    wide_cols = xs.wide_columns(wide["columns"])
+    wide_rows = [{"participant": p, **cells} for p, cells in wide["rows"].items()]
+    tables: list[tuple[xs.Table, tuple[xs.Col, ...] | None, list[dict]]] = [
+        (xs.BY_NAME["episodes"], None, episodes),
+        (xs.BY_NAME["ratings"], None, [r.to_dict() for r in ratings]),
+        (xs.BY_NAME["questionnaires"], None, [a.to_dict() for a in answers]),
+        (xs.BY_NAME["sessions"], None, sessions),
+        (xs.BY_NAME["trials"], None, trials),
+        (xs.BY_NAME["features"], None, feature_rows),
+        (xs.BY_NAME["participants_wide"], wide_cols, wide_rows),
+    ]
+    if demographics is not None:
+        tables.append((xs.BY_NAME["demographics"], None, demographics))
+    for table, cols, trows in tables:
+        head = [c.name for c in (cols or table.columns)]
+        yield z.add(table.path, _table_bytes(head, trows), rows=len(trows))
+    package = xs.datapackage(
+        study,
+        [(steps_t, None)] + [(t, c) for t, c, _ in tables],
+        datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+    )
+    yield z.add(
+        "datapackage.json", json.dumps(package, indent=2).encode(), rows=len(package["resources"])
+    )
+    yield z.add("CODEBOOK.md", xs.codebook(package).encode(), rows=0)
+    study_json = json.dumps(study, indent=2, sort_keys=True).encode()
+    yield z.add("study.json", study_json, rows=1)
+    # Per-episode facts with mode_info as nested JSON (kept for readers of earlier exports).
+    data = json.dumps(
+        [{k: e[k] for k in ("episode_id", "participant", "condition", "n_steps", "step_period",
+                           "content_hash", "incomplete", "excluded", "excluded_reason",
+                           "source", "mode_info")} | {"flags": info.flags}
+         for e, info in zip(episodes, infos, strict=True)],
+        indent=1,
+    ).encode()  # fmt: skip
+    yield z.add("episodes.json", data, rows=len(episodes))
+
+
+def _feature_rows(info: EpisodeInfo, arrays, features, params, settings_json: str) -> list[dict]:
+    out = []
+    for f in features:
+        try:
+            fv = f.compute(arrays, params)
+            value, unit, reason, bound = fv.value, fv.unit, fv.reason, fv.bound
+        except (KeyError, TypeError, ValueError, IndexError) as e:
+            # An array the feature needs was never recorded (e.g. no robot in a demonstration).
+            value, unit, reason, bound = None, f.unit, f"cannot be computed: {e}", None
+        status = "undefined" if value is None else ("bound" if bound else "ok")
+        out.append(
+            {
+                "episode_id": info.id, "participant": info.participant_code,
+                "condition": info.condition, "feature": f.id, "kind": f.kind, "name": f.name,
+                "value": value, "unit": unit, "status": status, "bound": bound,
+                "reason": reason, "settings": settings_json,
+            }
+        )  # fmt: skip
+    return out
+
+
+def _sessions_and_trials(
+    s, study_id: int, config: dict, infos: list[EpisodeInfo]
+) -> tuple[list[dict], list[dict]]:
+    by_trial: dict[int, list[EpisodeInfo]] = defaultdict(list)
+    first_episode: dict[int, int] = {}
+    for info in infos:
+        by_trial[info.trial_id].append(info)
+        first_episode[info.section_id] = min(first_episode.get(info.section_id, info.id), info.id)
+    sessions: list[dict] = []
+    trials: list[dict] = []
+    q = (
+        select(StudySession, Participant)
+        .join(Participant, Participant.id == StudySession.participant_id)
+        .where(StudySession.study_id == study_id)
+        .order_by(StudySession.id)
+    )
+    for sess, p in s.execute(q).all():
+        sections = list(
+            s.scalars(
+                select(Section).where(Section.session_id == sess.id).order_by(Section.position)
+            )
+        )
+        state = sess.state or {}
+        pauses = state.get("pauses") or []
+        paused = sum(
+            (datetime.fromisoformat(b) - datetime.fromisoformat(a)).total_seconds()
+            for a, b in pauses
+            if a and b
+        )
+        actual = sorted(
+            (sec for sec in sections if sec.id in first_episode), key=lambda x: first_episode[x.id]
+        )
+        sessions.append(
+            {
+                "session_id": sess.id, "participant": p.code, "participant_ref": p.external_ref,
+                "participant_index": sess.participant_index, "status": sess.status,
+                "consent_version": sess.consent_version, "consented_at": sess.consented_at,
+                "started_at": sess.started_at, "ended_at": sess.ended_at,
+                "pauses": len(pauses), "paused_seconds": float(paused) if pauses else 0.0,
+                "ended_early_reason": state.get("ended_reason"),
+                "order_design": config.get("order_design"),
+                "master_seed": config.get("master_seed"),
+                "planned_order": " > ".join(sec.condition for sec in sections),
+                "actual_order": " > ".join(sec.condition for sec in actual),
+                "participant_excluded": p.excluded,
+                "participant_excluded_reason": p.excluded_reason,
+            }
+        )  # fmt: skip
+        for sec in sections:
+            for tr in s.scalars(
+                select(Trial).where(Trial.section_id == sec.id).order_by(Trial.position)
+            ):
+                eps = by_trial.get(tr.id, [])
+                redos = [e for e in eps if (e.excluded_reason or "").startswith("redo:")]
+                complete = [e for e in eps if not e.incomplete]
+                kept = [e for e in complete if not e.excluded]
+                # An episode excluded for its data (not by a redo) still means the trial ran.
+                if tr.status == "skipped":
+                    status = "skipped"
+                elif len(complete) > len(redos):
+                    status = "redone" if redos else "done"
+                else:
+                    status = "planned"
+                trials.append(
+                    {
+                        "trial_id": tr.id, "session_id": sess.id, "participant": p.code, "participant_ref": p.external_ref,
+                        "section_position": sec.position, "condition": sec.condition,
+                        "block": sec.block, "trial": tr.position, "status": status,
+                        "skipped_reason": tr.skipped_reason, "episodes": len(eps),
+                        "redos": len(redos), "kept_episode_id": kept[-1].id if kept else None,
+                    }
+                )  # fmt: skip
+    return sessions, trials
+
+
+def _demographics(s, study_id: int) -> list[dict]:
+    q = (
+        select(Participant.code, Demographics)
+        .join(StudySession, StudySession.participant_id == Participant.id)
+        .join(Demographics, Demographics.participant_id == Participant.id)
+        .where(StudySession.study_id == study_id)
+        .order_by(Participant.id)
+    )
+    return [
+        {"participant": code, "age_band": d.age_band, "gender": d.gender,
+         "robot_experience": d.robot_experience}
+        for code, d in s.execute(q)
+    ]  # fmt: skip
 
 
 def _cells(arr: np.ndarray | None, i: int, width: int) -> list[str]:

@@ -79,7 +79,11 @@ def read_folder(folder: Path, root: Path, steps: int = STEPS) -> tuple[list[dict
     if len(set(counts.values())) != 1:
         raise PublishedDataError(f"{rel}: files disagree on the episode count: {counts}")
     for extra in sorted(folder.iterdir()):
-        if extra.is_file() and extra.name not in fmt.RECORDING_FILES:
+        if (
+            extra.is_file()
+            and extra.name not in fmt.RECORDING_FILES
+            and extra.name not in fmt.OUTCOME_FILES
+        ):
             warnings.append(f"skipped {rel}/{extra.name}: a duplicate or older copy, not imported")
     n = next(iter(counts.values()))
     return [{k: parsed[k][i] for k in parsed} for i in range(n)], warnings

@@ -38,6 +38,8 @@ def _out(r: Rating) -> dict:
         "scale_max": r.scale_max,
         "client_request_id": r.client_request_id,
         "created_at": r.created_at.isoformat() if r.created_at else None,
+        "source": r.source,
+        "source_ref": r.source_ref,
     }
 
 
@@ -52,8 +54,13 @@ def submit_rating(
     only_existing: bool = False,
     close_open_rating: bool = False,
     scale: tuple[int, int] = (1, 5),
+    source: str = "tablet",
+    source_ref: str | None = None,
 ) -> RatingResult:
     """Store one answer, once.
+
+    ``source`` says who gave it ("tablet" or "experimenter") and ``source_ref`` which tablet
+    link ("tablet_token:ID") or account; the audit event carries the same actor.
 
     ``only_existing``: answer a retry of an already stored answer, refuse a new one (the
     tablet's rating is no longer open). ``close_open_rating``: in the same transaction, close
@@ -117,13 +124,19 @@ def submit_rating(
                     scale_min=lo,
                     scale_max=hi,
                     client_request_id=client_request_id,
+                    source=source,
+                    source_ref=source_ref,
                 )
                 s.add(r)
                 s.flush()
                 if close_open_rating:
                     sess.state = {**(sess.state or {}), "open_rating": None}
                 audit.record(
-                    s, actor, "rating", f"session:{session_id}", {"rating_id": r.id, "item": item}
+                    s,
+                    actor,
+                    "rating",
+                    f"session:{session_id}",
+                    {"rating_id": r.id, "item": item, "source": source, "source_ref": source_ref},
                 )
                 return RatingResult(_out(r), created=True)
         except IntegrityError:

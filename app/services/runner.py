@@ -238,8 +238,14 @@ def _apply(s: Session, ld: Loaded, a: flow.Action) -> None:
         state["open_rating"] = None
     elif a.kind == "pause":
         sess.status = "paused"
+        # Each pause as [paused at, resumed at]: the export reports how long a session paused.
+        state["pauses"] = [*state.get("pauses", []), [now.isoformat(), None]]
     elif a.kind == "resume":
         sess.status = "running"
+        pauses = [list(p) for p in state.get("pauses", [])]
+        if pauses and pauses[-1][1] is None:
+            pauses[-1][1] = now.isoformat()
+        state["pauses"] = pauses
     elif a.kind == "end_early":
         sess.status, sess.ended_at = "ended_early", now
         state["ended_reason"], state["open_rating"] = a.reason, None

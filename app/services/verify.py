@@ -1,47 +1,124 @@
-"""`python -m app verify`: the audit chain, every episode's content hash, export manifests."""
+"""`python -m app verify`: the audit chain, the rows it vouches for, every episode's content
+hash, export manifests, and chain heads written down earlier.
+
+The chain alone cannot see its own tail cut off: a chain with its last events deleted is a
+valid, shorter chain. So the head is written down outside the database (every export records
+it in its manifest, every export and every verify run appends it to ``audit-heads.log`` in the
+data folder, and verify prints it for a lab notebook), and ``verify`` checks that every head
+written down earlier is still in the chain (``--expect HEAD`` for one noted by hand).
+"""
 
 from __future__ import annotations
 
 import hashlib
 import json
 import zipfile
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 
 from app.domain.study import episode_hash
-from app.storage import audit, repo
+from app.storage import audit, ledger, repo
 from app.storage.db import Database
-from app.storage.models import STEP_ARRAYS, Episode
+from app.storage.models import STEP_ARRAYS, Episode, Step
 
 # Every step array; arrays an episode never recorded (None) are left out of the hash, as the
 # importer and the recorder do.
 HASHED_FIELDS = STEP_ARRAYS
+HEADS_LOG = "audit-heads.log"
 
 
-def verify_database(db: Database) -> list[str]:
+@dataclass
+class Report:
+    problems: list[str] = field(default_factory=list)
+    head: tuple[int, str] | None = None
+    chain_id: str | None = None
+    events: int = 0
+    rows: int = 0
+
+
+def check_database(db: Database, expect: list[str] = (), heads_log: Path | None = None) -> Report:
     """Problems found, first broken link first; empty when everything holds."""
-    problems: list[str] = []
+    rep = Report()
     with db.read() as s:
         ok, msg = audit.verify_chain(s)
         if not ok:
-            problems.append(msg)
-        ids = list(
-            s.scalars(
-                select(Episode.id).where(Episode.content_hash.is_not(None)).order_by(Episode.id)
-            )
-        )
-        for eid in ids:
-            ep = s.get(Episode, eid)
-            arrays = repo.episode_arrays(s, eid, HASHED_FIELDS)
-            got = episode_hash({k: arrays[k] for k in HASHED_FIELDS})
-            if got != ep.content_hash:
-                problems.append(f"episode {eid}: steps do not match its content hash")
-            s.expunge_all()
+            rep.problems.append(msg)
+        rep.head = audit.head(s)
+        rep.chain_id = audit.chain_id(s)
+        rep.events = rep.head[0] if rep.head else 0
+        rep.problems += ledger.check(s)
+        rep.rows = len(ledger.recorded_rows(s)[0])
+        for h in expect:
+            if audit.find(s, h) is None:
+                rep.problems.append(
+                    f"expected head {h} is not in the audit chain: events were deleted or "
+                    "rewritten after it was written down"
+                )
+        for entry in read_heads(heads_log):
+            # The log may hold heads of other databases served from the same data folder.
+            if entry.get("chain_id") != rep.chain_id:
+                continue
+            if audit.find(s, entry["hash"]) is None:
+                rep.problems.append(
+                    f"head of audit event {entry['event_id']} ({entry['hash'][:16]}…, written "
+                    f"down at {entry['at']} by {entry['why']}) is no longer in the chain: "
+                    "events were deleted or rewritten"
+                )
+        rep.problems += _episodes(s)
+    return rep
+
+
+def _episodes(s) -> list[str]:
+    problems: list[str] = []
+    ids = list(
+        s.scalars(select(Episode.id).where(Episode.content_hash.is_not(None)).order_by(Episode.id))
+    )
+    for eid in ids:
+        ep = s.get(Episode, eid)
+        arrays = repo.episode_arrays(s, eid, HASHED_FIELDS)
+        got = episode_hash({k: arrays[k] for k in HASHED_FIELDS})
+        if got != ep.content_hash:
+            problems.append(f"episode {eid}: steps do not match its content hash")
+        n = s.scalar(select(func.count(Step.id)).where(Step.episode_id == eid))
+        if n != ep.n_steps:
+            problems.append(f"episode {eid}: n_steps {ep.n_steps} but {n} steps stored")
+        s.expunge_all()
     return problems
 
 
-def verify_export(path: Path) -> list[str]:
+def verify_database(db: Database) -> list[str]:
+    return check_database(db).problems
+
+
+def read_heads(path: Path | None) -> list[dict]:
+    if path is None or not path.is_file():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
+def write_head(
+    path: Path | None, head: tuple[int, str] | None, why: str, chain: str | None
+) -> None:
+    """Append a head to the log outside the database (a later verify checks it is kept)."""
+    if path is None or head is None:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    entry = {"at": datetime.now(UTC).isoformat(timespec="seconds"), "event_id": head[0],
+             "hash": head[1], "why": why, "chain_id": chain}  # fmt: skip
+    with path.open("a") as f:
+        f.write(json.dumps(entry) + "\n")
+
+
+def verify_export(path: Path, db: Database | None = None) -> list[str]:
     problems: list[str] = []
     try:
         zf = zipfile.ZipFile(path)
@@ -63,4 +140,16 @@ def verify_export(path: Path) -> list[str]:
                 problems.append(f"{path}: {f['path']} does not match its sha256")
         extra = set(zf.namelist()) - listed - {"manifest.json"}
         problems += [f"{path}: {name} is not in the manifest" for name in sorted(extra)]
+    head = manifest.get("audit") or {}
+    if db is not None and head.get("head_hash"):
+        with db.read() as s:
+            # Only an export of this database's chain can be checked against it.
+            if (
+                head.get("chain_id") == audit.chain_id(s)
+                and audit.find(s, head["head_hash"]) is None
+            ):
+                problems.append(
+                    f"{path}: its audit head (event {head.get('head_event_id')}) is not in this "
+                    "database's chain: events were deleted or rewritten since the export"
+                )
     return problems

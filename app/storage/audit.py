@@ -49,6 +49,9 @@ def record(
     # Microseconds are dropped: some backends store fewer, and the hash must survive a reload.
     at = utcnow().replace(microsecond=0)
     details = details or {}
+    if action != "rows":
+        # The ledger's rows event of this transaction is attributed to the same actor.
+        s.info["audit_actor"], s.info["audit_action"] = actor, action
     ev = AuditEvent(
         at=at,
         actor=actor,
@@ -76,3 +79,18 @@ def verify_chain(s: Session) -> tuple[bool, str]:
         prev = ev.hash
         n += 1
     return True, f"{n} audit events, chain intact"
+
+
+def head(s: Session) -> tuple[int, str] | None:
+    """(id, hash) of the chain's last event; None for an empty chain."""
+    row = s.execute(select(AuditEvent.id, AuditEvent.hash).order_by(AuditEvent.id.desc())).first()
+    return (row[0], row[1]) if row else None
+
+
+def chain_id(s: Session) -> str | None:
+    """The first event's hash: names this database's chain (an export records it)."""
+    return s.scalar(select(AuditEvent.hash).order_by(AuditEvent.id).limit(1))
+
+
+def find(s: Session, hash_: str) -> int | None:
+    return s.scalar(select(AuditEvent.id).where(AuditEvent.hash == hash_))

@@ -17,6 +17,7 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import ROOT, Settings, get_settings
+from app.storage import ledger
 
 
 def is_sqlite(url: str) -> bool:
@@ -62,6 +63,7 @@ class Database:
         self.url = url
         self.engine = make_engine(url, busy_timeout_ms)
         self._write = sessionmaker(self.engine, expire_on_commit=False)
+        ledger.install(self._write)
         self._read = sessionmaker(self.engine.execution_options(readonly=True))
         # Threads of one process queue here, in order, instead of polling SQLite's busy
         # handler (whose back-off sleeps give a long latency tail); other processes (the
@@ -100,6 +102,14 @@ def migrate(url: str, revision: str = "head") -> None:
         if db_path and db_path != ":memory:":
             Path(db_path).parent.mkdir(parents=True, exist_ok=True)
     command.upgrade(alembic_config(url), revision)
+    if revision == "head":
+        # A database written before the row ledger existed gets its rows recorded once.
+        db = Database(url)
+        try:
+            with db.write() as s:
+                ledger.baseline(s)
+        finally:
+            db.dispose()
 
 
 _db: Database | None = None

@@ -147,6 +147,8 @@ class Episode(Base):
     # model): the record a manipulation check needs. None for imported episodes.
     mode_info: Mapped[dict[str, Any] | None] = mapped_column(JSON)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    # When the recording stopped (completed or aborted); None for imported episodes.
+    ended_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     trial: Mapped[Trial] = relationship(back_populates="episodes")
     steps: Mapped[list[Step]] = relationship(
         back_populates="episode", order_by="Step.t", cascade="all, delete-orphan"
@@ -195,6 +197,10 @@ class Rating(Base):
     # Made by the tablet once per answer; a retried submit carries the same id.
     client_request_id: Mapped[str] = mapped_column(String(64), unique=True)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    # Who gave it: "tablet" (source_ref "tablet_token:ID", the paired link it came through),
+    # "experimenter" (source_ref the account name) or "import" (source_ref the file).
+    source: Mapped[str] = mapped_column(String(20), default="tablet", server_default="tablet")
+    source_ref: Mapped[str | None] = mapped_column(String(120))
     __table_args__ = (
         CheckConstraint("value >= scale_min AND value <= scale_max", name="ck_rating_range"),
         Index("ix_rating_session", "session_id"),

@@ -6,6 +6,7 @@ import json
 import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from datetime import datetime
 
 import numpy as np
 from sqlalchemy import Select, String, func, select, type_coerce
@@ -47,6 +48,8 @@ class EpisodeInfo:
     flags: list[str]
     source: str | None
     mode_info: dict | None = None
+    created_at: datetime | None = None
+    ended_at: datetime | None = None
 
     @property
     def subject_number(self) -> int | None:
@@ -106,6 +109,8 @@ def _info(row) -> EpisodeInfo:
         flags=list(ep.flags or []),
         source=ep.source,
         mode_info=ep.mode_info,
+        created_at=ep.created_at,
+        ended_at=ep.ended_at,
     )
 
 

@@ -2,19 +2,24 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+import csv
+import io
+from dataclasses import fields
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
-from fastapi.responses import JSONResponse, StreamingResponse
+from fastapi.responses import JSONResponse, Response, StreamingResponse
 from pydantic import BaseModel, Field
 from sqlalchemy.orm import Session
 
 from app.services import exporter
+from app.services.exporter import neutralise
+from app.services.outcomes import AnswerRow, RatingRow, answer_rows, rating_rows
 from app.services.ratings import RatingError, list_ratings, submit_rating
 from app.storage import repo
 from app.storage.models import STEP_ARRAYS, Study
 from app.web.deps import get_db, read_session
-from app.web.errors import ErrorOut
+from app.web.errors import ErrorOut, ValidationErrorOut
 
 router = APIRouter(prefix="/api", tags=["api"])
 NOT_FOUND = {404: {"model": ErrorOut, "description": "not found"}}
@@ -99,6 +104,10 @@ class RatingOut(BaseModel):
     scale_max: int
     client_request_id: str
     created_at: str | None
+    source: str = Field(description="tablet | experimenter | import")
+    source_ref: str | None = Field(
+        None, description="tablet_token:ID for a tablet, the account name for an experimenter"
+    )
 
 
 def _episode_out(info: repo.EpisodeInfo) -> dict:
@@ -165,18 +174,35 @@ def episode(episode_id: int, s: Session = Depends(read_session)) -> dict:
     responses={
         200: {"content": {"application/zip": {}}, "description": "zip with manifest.json"},
         **NOT_FOUND,
-        422: {"model": ErrorOut, "description": "unknown format"},
+        403: {"model": ErrorOut, "description": "demographics asked for without the admin role"},
+        422: {"model": ErrorOut, "description": "unknown format, or an empty study"},
     },
 )
 def export(
     request: Request,
     study_id: int,
     format: str = Query("published", description="published | csv"),
+    demographics: bool = Query(
+        False, description="csv only, admin only: add demographics.csv keyed by participant code"
+    ),
 ) -> StreamingResponse:
+    from app.services.verify import HEADS_LOG
+
+    user = request.state.user
+    if demographics and user.role != "admin":
+        raise HTTPException(403, "only an admin may export demographics")
+    if demographics and format != "csv":
+        raise HTTPException(422, "demographics: only the csv format can include them")
+    settings = request.app.state.settings
+    opts = exporter.ExportOptions(
+        actor=user.username,
+        include_demographics=demographics,
+        heads_log=settings.data_dir / HEADS_LOG,
+    )
     try:
-        stream = exporter.export_study(get_db(request), study_id, format)
+        stream = exporter.export_study(get_db(request), study_id, format, opts)
     except exporter.ExportError as e:
-        raise HTTPException(404 if "not found" in str(e) else 422, str(e)) from None
+        raise HTTPException(e.status, str(e)) from None
     name = f"study-{study_id}-{format}.zip"
     return StreamingResponse(
         stream,
@@ -196,6 +222,9 @@ def export(
     },
 )
 def post_rating(request: Request, session_id: int, body: RatingIn):
+    """A rating entered by the experimenter (e.g. from a paper form): stored with the
+    account as its source, so it is never mistaken for the participant's tablet."""
+    username = request.state.user.username
     try:
         res = submit_rating(
             get_db(request),
@@ -204,6 +233,9 @@ def post_rating(request: Request, session_id: int, body: RatingIn):
             body.client_request_id,
             body.episode_id,
             body.item,
+            actor=username,
+            source="experimenter",
+            source_ref=username,
         )
     except RatingError as e:
         raise HTTPException(e.status, e.detail) from None
@@ -213,3 +245,203 @@ def post_rating(request: Request, session_id: int, body: RatingIn):
 @router.get("/sessions/{session_id}/ratings", response_model=list[RatingOut])
 def get_ratings(request: Request, session_id: int) -> list[dict]:
     return list_ratings(get_db(request), session_id)
+
+
+# --- outcome data: a study's ratings and questionnaire answers (rows of app.services.outcomes)
+
+
+class RatingRowOut(BaseModel):
+    rating_id: int
+    participant: str = Field(description="participant code")
+    session_id: int
+    episode_id: int
+    section_position: int
+    condition: str
+    block: int | None
+    trial: int = Field(description="trial position in its section")
+    item: str
+    value: int
+    scale_min: int
+    scale_max: int
+    submitted_at: str | None
+    source: str = Field(description="tablet | experimenter | import")
+    source_ref: str | None = Field(
+        None, description="tablet_token:ID for a tablet, the account name for an experimenter"
+    )
+    client_request_id: str
+    episode_excluded: bool
+    episode_incomplete: bool
+    participant_excluded: bool
+
+
+class RatingRowPage(BaseModel):
+    items: list[RatingRowOut]
+    total: int
+    page: int
+    page_size: int
+
+
+class AnswerRowOut(BaseModel):
+    rating_id: int
+    participant: str = Field(description="participant code")
+    session_id: int
+    block: str = Field(description="questionnaire block id")
+    item: str = Field(description="block.N")
+    item_left: str | None = Field(None, description="anchor at scale_min")
+    item_right: str | None = Field(None, description="anchor at scale_max")
+    item_version: str | None
+    reversed: bool | None
+    value: int
+    scale_min: int
+    scale_max: int
+    submitted_at: str | None
+    source: str = Field(description="tablet | experimenter | import")
+    source_ref: str | None
+    client_request_id: str
+    participant_excluded: bool
+
+
+class AnswerRowPage(BaseModel):
+    items: list[AnswerRowOut]
+    total: int
+    page: int
+    page_size: int
+
+
+OUTCOME_RESPONSES: dict[int | str, dict[str, Any]] = {
+    200: {
+        "content": {"text/csv": {"schema": {"type": "string"}}},
+        "description": "one page as JSON, or with Accept: text/csv (or format=csv) every "
+        "matching row as CSV: a header of the field names, booleans as 0/1, empty for null",
+    },
+    **NOT_FOUND,
+    422: {
+        "model": ValidationErrorOut,
+        "description": "the request is not valid (e.g. page_size above the configured maximum)",
+    },
+}
+FORMAT_QUERY = Query(
+    None, description="csv: the same as Accept: text/csv (for a plain download link)"
+)
+
+
+def _accepts_csv(request: Request, format: str | None) -> bool:
+    """format=csv, or an Accept header that prefers text/csv to JSON."""
+    if format is not None:
+        return format == "csv"
+    q: dict[str, float] = {}
+    for part in request.headers.get("accept", "").split(","):
+        media, *params = (x.strip() for x in part.split(";"))
+        weight = 1.0
+        for p in params:
+            if p.replace(" ", "").startswith("q="):
+                try:
+                    weight = float(p.split("=", 1)[1])
+                except ValueError:
+                    weight = 0.0
+        q[media.lower()] = max(q.get(media.lower(), 0.0), weight)
+    csv_q = q.get("text/csv", 0.0)
+    return csv_q > 0 and csv_q >= q.get("application/json", 0.0)
+
+
+def _csv_cell(v: object) -> object:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return int(v)
+    if isinstance(v, str):
+        return neutralise(v)
+    return v
+
+
+def _csv_response(cls: type, rows: list, name: str) -> Response:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\r\n")
+    names = [f.name for f in fields(cls)]
+    w.writerow(names)
+    for r in rows:
+        w.writerow([_csv_cell(getattr(r, n)) for n in names])
+    return Response(
+        buf.getvalue(),
+        media_type="text/csv; charset=utf-8",
+        headers={"Content-Disposition": f'attachment; filename="{name}"'},
+    )
+
+
+def _outcome_page(
+    request: Request,
+    s: Session,
+    study_id: int,
+    page: int,
+    page_size: int,
+    fetch,
+    cls: type,
+    kind: str,
+    format: str | None,
+):
+    limit = request.app.state.settings.page_size_max
+    if page_size > limit:
+        raise HTTPException(422, f"page_size: at most {limit}, got {page_size}")
+    if s.get(Study, study_id) is None:
+        raise HTTPException(404, f"study {study_id} not found")
+    rows = fetch()
+    if _accepts_csv(request, format):
+        return _csv_response(cls, rows, f"study-{study_id}-{kind}.csv")
+    start = (page - 1) * page_size
+    return {
+        "items": [r.to_dict() for r in rows[start : start + page_size]],
+        "total": len(rows),
+        "page": page,
+        "page_size": page_size,
+    }
+
+
+@router.get(
+    "/studies/{study_id}/ratings", response_model=RatingRowPage, responses=OUTCOME_RESPONSES
+)
+def study_ratings(
+    request: Request,
+    study_id: int,
+    participant: str | None = Query(None, description="participant code"),
+    condition: str | None = Query(
+        None, description="section condition; diversion matches every diversion:RBF-k"
+    ),
+    item: str | None = Query(None, description="rated item, e.g. performance"),
+    page: int = Query(1, ge=1),
+    page_size: int = Query(50, ge=1),
+    format: Literal["json", "csv"] | None = FORMAT_QUERY,
+    s: Session = Depends(read_session),
+):
+    """Every episode rating of a study with its trial, condition, source and exclusions, in
+    (participant, section, trial) order."""
+    return _outcome_page(
+        request, s, study_id, page, page_size,
+        lambda: rating_rows(s, study_id, participant, condition, item),
+        RatingRow, "ratings", format,
+    )  # fmt: skip
+
+
+@router.get(
+    "/studies/{study_id}/questionnaires",
+    response_model=AnswerRowPage,
+    responses=OUTCOME_RESPONSES,
+)
+def study_questionnaires(
+    request: Request,
+    study_id: int,
+    participant: str | None = Query(None, description="participant code"),
+    item: str | None = Query(
+        None, description="an item (godspeed_likeability.1) or a whole block (godspeed_likeability)"
+    ),
+    page: int = Query(1, ge=1),
+    page_size: int = Query(50, ge=1),
+    format: Literal["json", "csv"] | None = FORMAT_QUERY,
+    s: Session = Depends(read_session),
+):
+    """Every end-of-session questionnaire answer of a study, with its item's anchors and
+    version, in (participant, answer) order."""
+    return _outcome_page(
+        request, s, study_id, page, page_size,
+        lambda: answer_rows(s, study_id, participant, item),
+        AnswerRow, "questionnaires", format,
+    )  # fmt: skip

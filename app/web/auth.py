@@ -228,10 +228,15 @@ def revoke_tablet_tokens(db: Database, session_id: int, actor: str) -> int:
 def tablet_session(db: Database, token: str) -> int:
     """The session a tablet token may rate in; 404 for unknown or revoked tokens (no hint
     which)."""
+    return tablet_token(db, token)[0]
+
+
+def tablet_token(db: Database, token: str) -> tuple[int, int]:
+    """(session id, token row id) of a live tablet token; 404 as ``tablet_session``."""
     with db.read() as s:
         row = s.scalar(select(TabletToken).where(TabletToken.token_sha256 == _digest(token)))
     if row is None or row.revoked_at is not None:
         raise HTTPException(
             404, "unknown or revoked tablet link: ask the experimenter to pair again"
         )
-    return row.session_id
+    return row.session_id, row.id

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.responses import HTMLResponse
 from fastapi.templating import Jinja2Templates
@@ -9,10 +11,11 @@ from markupsafe import Markup
 from sqlalchemy.orm import Session
 
 from app.config import ROOT
+from app.services.outcomes import outcomes_summary
 from app.storage import repo
 from app.storage.models import Study
 from app.web.deps import read_session
-from app.web.svg import line_chart
+from app.web.svg import line_chart, strip_chart
 
 templates = Jinja2Templates(directory=str(ROOT / "templates"))
 
@@ -34,6 +37,12 @@ def fmt_num(v: object, digits: int = 3) -> str:
 
 templates.env.filters["num"] = fmt_num
 router = APIRouter(include_in_schema=False)
+
+
+def _with_charts(summary: dict[str, Any]) -> dict[str, Any]:
+    for col in summary["columns"]:
+        col["chart"] = Markup(strip_chart(col["label"], col["values"], *col["scale"]))
+    return summary
 
 
 @router.get("/", response_class=HTMLResponse)
@@ -65,6 +74,7 @@ def study_page(
             "page": max(page, 1),
             "pages": max(1, -(-total // size)),
             "overview": overview,
+            "outcomes": _with_charts(outcomes_summary(s, study_id)),
             "csrf": request.state.user.csrf,
         },
     )

@@ -95,6 +95,37 @@ def _exclude(request: Request, model, row_id: int, reason: str, actor: str) -> d
     return {"id": row_id, "excluded": True, "reason": reason}
 
 
+def _include(request: Request, model, row_id: int, actor: str) -> dict:
+    """Undo an exclusion; the reason it had stays in the audit trail."""
+    name = model.__tablename__
+    with get_db(request).write() as s:
+        row = s.get(model, row_id)
+        if row is None:
+            raise HTTPException(404, f"{name} {row_id} not found")
+        if not row.excluded:
+            raise HTTPException(409, f"{name} {row_id} is not excluded")
+        if name == "episode" and (row.excluded_reason or "").startswith("redo:"):
+            raise HTTPException(
+                409, f"episode {row_id} was replaced by a redo: its trial has a newer episode"
+            )
+        was = row.excluded_reason
+        row.excluded, row.excluded_reason = False, None
+        audit.record(s, actor, f"{name}_included", f"{name}:{row_id}", {"was": was})
+    return {"id": row_id, "excluded": False, "reason": None}
+
+
+@router.delete("/api/participants/{participant_id}/exclude", tags=["api"], responses=ERRORS)
+def include_participant(
+    request: Request, participant_id: int, user=Depends(auth.require_user)
+) -> dict:
+    return _include(request, Participant, participant_id, user.username)
+
+
+@router.delete("/api/episodes/{episode_id}/exclude", tags=["api"], responses=ERRORS)
+def include_episode(request: Request, episode_id: int, user=Depends(auth.require_user)) -> dict:
+    return _include(request, Episode, episode_id, user.username)
+
+
 @router.post("/api/participants/{participant_id}/exclude", tags=["api"], responses=ERRORS)
 def exclude_participant(
     request: Request, participant_id: int, body: Exclusion, user=Depends(auth.require_user)
@@ -201,12 +232,18 @@ def estop(request: Request, user=Depends(auth.require_user)) -> dict:
 
 @router.post("/api/controller/estop/release", tags=["api"], responses={502: {"model": ErrorOut}})
 def estop_release(request: Request, user=Depends(auth.require_user)) -> dict:
-    return _forward(request, "/estop/release")
+    out = _forward(request, "/estop/release")
+    with get_db(request).write() as s:
+        audit.record(s, user.username, "estop_release", None)
+    return out
 
 
 @router.post("/api/controller/stop", tags=["api"], responses={502: {"model": ErrorOut}})
 def stop(request: Request, user=Depends(auth.require_user)) -> dict:
-    return _forward(request, "/stop")
+    out = _forward(request, "/stop")
+    with get_db(request).write() as s:
+        audit.record(s, user.username, "stop", None)
+    return out
 
 
 @router.get("/api/controller/state", tags=["api"], responses={502: {"model": ErrorOut}})

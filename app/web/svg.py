@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections import defaultdict
 from collections.abc import Sequence
 from html import escape
 
@@ -143,4 +144,57 @@ def bar_chart(
         f'<text x="12" y="{pad_t + ph / 2}" font-size="11" text-anchor="middle" '
         f'transform="rotate(-90 12 {pad_t + ph / 2})">{escape(y_label)}</text></svg>'
     )
+    return "".join(parts)
+
+
+def strip_chart(
+    title: str,
+    points: list[tuple[str, float]],
+    lo: int,
+    hi: int,
+    width: int = 260,
+) -> str:
+    """One dot per participant (their mean) on the rating scale, and a line at the mean."""
+    pad_l, pad_r, step = 16, 16, 9
+    stacks: dict[float, int] = defaultdict(int)
+    placed = []
+    for name, v in points:
+        k = round(v, 2)
+        placed.append((name, v, stacks[k]))
+        stacks[k] += 1
+    tallest = max(stacks.values(), default=1)
+    axis_y = 44 + tallest * step
+    height = axis_y + 22
+    span = max(hi - lo, 1)
+
+    def px(v: float) -> float:
+        return pad_l + (v - lo) / span * (width - pad_l - pad_r)
+
+    mean = sum(v for _, v in points) / len(points) if points else None
+    parts = [
+        f'<svg class="chart" viewBox="0 0 {width} {height}" width="{width}" height="{height}" '
+        f'role="img" aria-label="{escape(title)}" xmlns="http://www.w3.org/2000/svg">',
+        f'<text x="{pad_l}" y="14" font-size="12" font-weight="bold">{escape(title)}</text>',
+        f'<line x1="{pad_l}" x2="{width - pad_r}" y1="{axis_y}" y2="{axis_y}" stroke="#888"/>',
+    ]
+    for tv in range(lo, hi + 1):
+        parts.append(
+            f'<line x1="{px(tv):.1f}" x2="{px(tv):.1f}" y1="{axis_y}" y2="{axis_y + 4}" '
+            f'stroke="#888"/><text x="{px(tv):.1f}" y="{axis_y + 15}" font-size="10" '
+            f'text-anchor="middle">{tv}</text>'
+        )
+    if mean is not None:
+        parts.append(
+            f'<text x="{pad_l}" y="29" font-size="10" fill="#d62728">'
+            f"mean {mean:.3g} (n={len(points)})</text>"
+            f'<line class="mean" x1="{px(mean):.1f}" x2="{px(mean):.1f}" y1="34" '
+            f'y2="{axis_y}" stroke="#d62728" stroke-width="2"><title>mean {mean:.3g}</title></line>'
+        )
+    for name, v, level in placed:
+        parts.append(
+            f'<circle class="dot" cx="{px(v):.1f}" cy="{axis_y - 6 - level * step}" r="4" '
+            f'fill="#1f77b4" fill-opacity="0.8" stroke="#fff" stroke-width="0.8">'
+            f"<title>{escape(name)}: {v:.3g}</title></circle>"
+        )
+    parts.append("</svg>")
     return "".join(parts)

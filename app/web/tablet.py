@@ -129,7 +129,7 @@ def tablet_state(request: Request, token: str) -> dict:
 )
 def tablet_rate(request: Request, token: str, body: TabletRating):
     db = get_db(request)
-    sid = tablet_token_session(request, token)
+    sid, token_id = auth.tablet_token(db, token)
     open_ = _open_rating(db, sid)
     item = (open_ or {}).get("item", "performance")
     is_open = bool(open_) and open_["episode_id"] == body.episode_id
@@ -142,9 +142,11 @@ def tablet_rate(request: Request, token: str, body: TabletRating):
             body.client_request_id,
             body.episode_id,
             item,
-            actor="tablet",
+            actor=f"tablet:{token_id}",
             only_existing=not is_open,
             close_open_rating=is_open,
+            source="tablet",
+            source_ref=f"tablet_token:{token_id}",
         )
     except RatingError as e:
         raise HTTPException(e.status, e.detail) from None
@@ -164,7 +166,7 @@ def tablet_rate(request: Request, token: str, body: TabletRating):
 def tablet_answer(request: Request, token: str, body: TabletAnswer):
     """One questionnaire item; the questionnaire closes when every item is answered."""
     db = get_db(request)
-    sid = tablet_token_session(request, token)
+    sid, token_id = auth.tablet_token(db, token)
     try:
         block, _ = questionnaire_item(body.item)
     except ValueError as e:
@@ -178,9 +180,11 @@ def tablet_answer(request: Request, token: str, body: TabletAnswer):
             body.client_request_id,
             None,
             body.item,
-            actor="tablet",
+            actor=f"tablet:{token_id}",
             only_existing=block.id not in open_blocks,
             scale=(block.scale_min, block.scale_max),
+            source="tablet",
+            source_ref=f"tablet_token:{token_id}",
         )
     except RatingError as e:
         raise HTTPException(e.status, e.detail) from None
@@ -190,7 +194,11 @@ def tablet_answer(request: Request, token: str, body: TabletAnswer):
             sess = s.get(StudySession, sid)
             sess.state = {**(sess.state or {}), "open_questionnaire": None}
             audit.record(
-                s, "tablet", "questionnaire_done", f"session:{sid}", {"blocks": open_blocks}
+                s,
+                f"tablet:{token_id}",
+                "questionnaire_done",
+                f"session:{sid}",
+                {"blocks": open_blocks},
             )
     return JSONResponse(res.rating, status_code=201 if res.created else 200)
 
