@@ -90,3 +90,30 @@ def test_export_errors_on_the_command_line(imported_db, monkeypatch, capsys, tmp
     assert rc == 0 and "wrote" in stdout
     manifest = json.loads(zipfile.ZipFile(out).read("manifest.json"))
     assert manifest["exported_by"].startswith("cli:")
+
+
+def test_estop_release_and_stop_through_the_web_app_are_audited(imported_db, client_for):
+    from sqlalchemy import select
+
+    from app.storage.models import AuditEvent
+    from tests.conftest import start_controller
+
+    exp = client_for(imported_db)
+    with start_controller(imported_db.url) as ctl:
+        exp.app.state.settings.controller_url = ctl
+        assert exp.post("/api/controller/estop").status_code == 200
+        assert exp.get("/api/controller/state").json()["estop"] is True
+        assert exp.post("/api/controller/estop/release").status_code == 200
+        assert exp.post("/api/controller/stop").status_code == 200
+    with imported_db.read() as s:
+        evs = [
+            (e.actor, e.action)
+            for e in s.scalars(
+                select(AuditEvent).where(AuditEvent.action.in_(["estop", "estop_release", "stop"]))
+            )
+        ]
+    assert evs == [
+        ("test-experimenter", "estop"),
+        ("test-experimenter", "estop_release"),
+        ("test-experimenter", "stop"),
+    ]
