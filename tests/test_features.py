@@ -51,14 +51,20 @@ def test_faster_reach_gives_larger_hbf1() -> None:
     assert fast > 1.5 * slow
 
 
-def test_withdrawal_dependent_hbfs_are_none_when_the_hand_stays_out() -> None:
+def test_a_hand_that_stays_out_gives_bounds_and_no_withdrawal() -> None:
     human = fist_bump(5, 5, 10, 6)
     human[16:] = HOLD
     hbf = compute_hbfs("fistbump", synthetic_episode(human), FistBumpParams())
     # The preferred (end) rest is out toward the robot, so the start becomes rest.
-    assert hbf["HBF-1"].value is not None and hbf["HBF-3"].value is not None
-    for k in ("HBF-2", "HBF-4"):
-        assert hbf[k].value is None and "never_withdraws" in hbf[k].reason
+    assert hbf["HBF-1"].status == "ok" and hbf["HBF-3"].status == "ok"
+    # The hold lasts past the end: its duration is a lower bound; no withdrawal was recorded.
+    assert hbf["HBF-2"].status == "bound" and hbf["HBF-2"].bound == "lower"
+    assert hbf["HBF-2"].value == pytest.approx((T - 10) * DT, abs=2 * DT)
+    assert hbf["HBF-4"].value is None and "no withdrawal in the recording" in hbf["HBF-4"].reason
+    strict = compute_hbfs(
+        "fistbump", synthetic_episode(human), FistBumpParams(censored="undefined")
+    )
+    assert strict["HBF-2"].value is None and "never_withdraws" in strict["HBF-2"].reason
 
 
 def test_rbfs_on_a_synthetic_episode() -> None:
@@ -77,10 +83,11 @@ def test_reach_delay_is_censored_when_the_human_starts_out() -> None:
     human = fist_bump(5, 5, 10, 6)
     human[:8] = HOLD
     arrays = synthetic_episode(human)
-    strict = compute_rbfs("fistbump", arrays)["RBF-1"]
+    strict = compute_rbfs("fistbump", arrays, FistBumpParams(censored="undefined"))["RBF-1"]
     assert strict.value is None and "starts_away_from_rest" in strict.reason
-    bound = compute_rbfs("fistbump", arrays, FistBumpParams(censored="bound"))["RBF-1"]
+    bound = compute_rbfs("fistbump", arrays)["RBF-1"]  # the default keeps it, as a bound
     assert bound.bound == "lower" and bound.value == pytest.approx(7 * DT, abs=DT)
+    assert bound.status == "bound"
 
 
 def test_normalise_matches_scipy() -> None:
@@ -141,9 +148,9 @@ def test_manipulation_check_rbf3_and_rbf4(check) -> None:
     assert check["params"]["censored"] == "bound"
 
 
-def test_strict_default_leaves_censored_reach_delays_undefined(pairs) -> None:
-    strict = manipulation_check(pairs)
-    bound = manipulation_check(pairs, params=FistBumpParams(censored="bound"))
+def test_dropping_censored_values_leaves_reach_delays_undefined(pairs) -> None:
+    strict = manipulation_check(pairs, params=FistBumpParams(censored="undefined"))
+    bound = manipulation_check(pairs)
     assert strict["RBF-1"]["n"] < bound["RBF-1"]["n"]
     assert any("starts_away_from_rest" in u["reason"] for u in strict["RBF-1"]["undefined"])
     assert strict["RBF-5"]["n"] == bound["RBF-5"]["n"]
@@ -157,9 +164,13 @@ def test_published_hbfs_are_defined_or_explained(published) -> None:
         for ep in eps:
             hbf = compute_hbfs("fistbump", ep.arrays)
             for v in hbf.values():
-                assert (v.value is None) == (v.reason is not None)
+                # A value's reason says why it is missing, or what kind of value it is.
+                assert v.value is not None or v.reason
+                assert (v.reason is None) == (v.status == "ok")
             if hbf["HBF-3"].value is not None:
-                assert 0.5 < hbf["HBF-3"].value < 1.5  # a fist height in metres
+                # A fist height in metres: from hip height to raised above the head (natural
+                # subject 12's last trial is held at 1.56 m, the wrist 1.66 m at its highest).
+                assert 0.5 < hbf["HBF-3"].value < 2.0
             full += all(v.value is not None for v in hbf.values())
         counts[cond] = (full, len(eps))
     assert all(full > 0 for full, _ in counts.values()), counts

@@ -41,14 +41,15 @@ same definition as the RBF itself.
   performer's hold it catches up: if the performer still holds, the puppet follows it live
   again; if it has already withdrawn, the puppet replays the withdrawal delayed from its last
   hold pose.
-* **RBF-3, bump position offset.** φ = mean distance between the human fist and the robot fist
-  while both hold. While the performer's hand is away from home (beyond the robot's
+* **RBF-3, bump position offset.** φ = distance between where the human fist is held (the
+  mean over the human's hold) and where the robot fist is held (the mean over its hold). While the performer's hand is away from home (beyond the robot's
   ``away_threshold``, the segmentation's excursion, which contains every hold step) and a human
   hand is known, joint offsets δ on ``offset_joints`` (default RShoulderPitch, RElbowRoll, as in the
   authors' diversion) are solved each step so that the puppet hand lies at (1 + r) (or 1 − r)
-  times the current performer-to-human distance: the minimum-norm δ for that scalar constraint, by
-  Gauss-Newton on a numerical gradient of the distance. Per step d_div = (1 ± r) d_nor, so the mean
-  over any common set of hold steps has ratio r. Distances are taken in the frame the RBF uses
+  times the performer's distance to the human's hold position (the mean of the human hold the
+  stream shows so far; the current human position before it): the minimum-norm δ for that scalar
+  constraint, by Gauss-Newton on a numerical gradient of the distance. Per step
+  d_div = (1 ± r) d_nor about the human's hold, so a compact robot hold keeps ratio r. Distances are taken in the frame the RBF uses
   (``robot_hand_in_base_frame``: heading of the first step, re-anchored at ``anchor``).
 * **RBF-4, torso movement.** HipRoll is scaled about its first value h0: h0 + k (h − h0) with
   k = 1 − r (``direction`` −1, default: the published diverted runs show less hip motion,
@@ -85,6 +86,7 @@ from typing import Any
 import numpy as np
 
 from app.domain.segmentation import (
+    SegmentationParams,
     path_speed,
     robot_hand_in_base_frame,
     segment,
@@ -234,7 +236,7 @@ class Diversion(abc.ABC):
 
     def _onset_walked_back(self) -> int:
         """The robot's movement onset as the segmentation would place it, seen from this step."""
-        return _walk_back(np.asarray(self._hand), self.t, self.params.features.robot.still_speed)
+        return _walk_back(np.asarray(self._hand), self.t, self.params.features.robot)
 
     def _away(self) -> bool:
         away = self.params.features.robot.away_threshold
@@ -364,11 +366,12 @@ def robot_stream_arrays(joints: np.ndarray, human_hand: np.ndarray, hand: HandFn
             "robot_hand": pos, "robot_ori": ori}  # fmt: skip
 
 
-def _walk_back(hand: np.ndarray, start: int, still_speed: float) -> int:
-    """From ``start``, back over steps whose central-difference speed is not still."""
+def _walk_back(hand: np.ndarray, start: int, seg: SegmentationParams) -> int:
+    """From ``start``, back over steps the segmentation would call moving (central-difference
+    speed at least its still speed), as it places a reach onset."""
     speed = step_speed(hand) if len(hand) > 1 else np.zeros(1)
     rs = start
-    while rs > 0 and speed[rs - 1] >= still_speed:
+    while rs > 0 and speed[rs - 1] >= seg.still_speed:
         rs -= 1
     return rs
 
@@ -397,7 +400,7 @@ class DelayReach(_HoldThenDelay):
     def _event_of(self, hand: np.ndarray) -> int | None:
         # The reach onset as the segmentation places it, walking back over moving steps from
         # the newest step (at the trigger the excursion the segmentation needs is not there yet).
-        return _walk_back(hand, len(hand) - 1, self.params.features.robot.still_speed)
+        return _walk_back(hand, len(hand) - 1, self.params.features.robot)
 
     def _human_reach_onset(self) -> int | None:
         """The human reach onset (step index), as soon as the hand has left rest.
@@ -588,6 +591,15 @@ class OffsetPosition(Diversion):
         ori = np.stack([self._ori[0], self._ori[0]])
         return robot_hand_in_base_frame(track, ori, self.params.features.anchor, 0)[1]
 
+    def _human_reference(self) -> np.ndarray:
+        """Where the human fist is offered: RBF-3 compares the robot's hold position with the
+        mean of the human's hold, so once the stream so far shows a human hold, that mean;
+        before it, the current position."""
+        seg = self._human_seg()
+        if seg is not None and seg.has_hold:
+            return np.asarray(self._human)[seg.hold_steps()].mean(axis=0)
+        return self._human[-1]
+
     def _distance(self, q: np.ndarray, human: np.ndarray) -> float:
         return float(np.linalg.norm(self._base(self.hand(q)[0]) - human))
 
@@ -595,7 +607,7 @@ class OffsetPosition(Diversion):
         if not (self._away() and self._human_seen):
             self.offset = np.zeros(6)
             return q
-        human = self._human[-1]
+        human = self._human_reference()
         p = self.params
         d_nor = float(np.linalg.norm(self._base(self._hand[-1]) - human))
         target = d_nor * (1.0 + self.direction * self.r)

@@ -79,6 +79,11 @@ NO_REACH = "no_reach"
 NO_HOLD = "no_hold"
 STARTS_AWAY = "starts_away_from_rest"
 NEVER_WITHDRAWS = "never_withdraws"
+# States of a phase boundary.
+OBSERVED = "observed"
+CENSORED_START = "censored_start"
+CENSORED_END = "censored_end"
+ABSENT = "absent"
 
 
 @dataclass(frozen=True)
@@ -86,10 +91,17 @@ class SegmentationParams:
     """Every choice of the segmentation; stored with each result."""
 
     smooth_method: str = "median"  # "median" | "mean" | "none"
+    # What "still" measures: "speed" (the hand's speed) or "radial" (the rate of change of its
+    # distance from rest: the hand has stopped approaching or leaving the partner, whatever it
+    # does sideways or however the tracker jitters across the line of approach).
+    still_measure: str = "speed"
     smooth_window: int = 5  # steps, odd
     still_speed: float = 0.02  # m/step; below it a step is "still"
     away_threshold: float = 0.08  # m from the rest pose; beyond it the hand is "away"
     min_hold_steps: int = 3  # consecutive still steps that make a hold
+    # Only still runs within this distance (m) of the excursion's farthest point make the hold;
+    # None: any still run inside the excursion.
+    hold_near_peak: float | None = None
     rest_from: str = "end"  # "start" | "end": the end of the episode whose pose is rest
     rest_steps: int = 5  # steps at that end whose median is the rest pose
     # Direction from rest toward the partner. When given and the preferred end lies farther
@@ -98,6 +110,8 @@ class SegmentationParams:
     step_period: float = 0.05  # s per step (nominal); only used to report speeds in m/s
 
     def __post_init__(self) -> None:
+        if self.still_measure not in ("speed", "radial"):
+            raise ValueError(f"still_measure must be speed or radial: {self.still_measure}")
         if self.smooth_method not in ("median", "mean", "none"):
             raise ValueError(f"smooth_method must be median, mean or none: {self.smooth_method}")
         if self.smooth_window < 1 or self.smooth_window % 2 == 0:
@@ -122,12 +136,19 @@ class SegmentationParams:
         return d
 
 
-HUMAN_HAND_PARAMS = SegmentationParams(approach_direction=(-1.0, 0.0, 0.0))
+HUMAN_HAND_PARAMS = SegmentationParams(
+    approach_direction=(-1.0, 0.0, 0.0),
+    still_measure="radial",
+    min_hold_steps=1,
+    hold_near_peak=0.08,
+)
 ROBOT_HAND_PARAMS = SegmentationParams(
     smooth_method="none",
+    still_measure="radial",
     still_speed=0.01,
     away_threshold=0.15,
-    min_hold_steps=2,
+    min_hold_steps=1,
+    hold_near_peak=0.15,
     rest_from="start",
     rest_steps=1,
     approach_direction=(0.0, 0.0, 1.0),
@@ -150,10 +171,40 @@ class Segmentation:
     smoothed: np.ndarray = field(repr=False)  # (T, 3)
     speed: np.ndarray = field(repr=False)  # (T,) m/step
     rest_end: str = "start"  # the end of the episode that gave the rest pose
+    # The reach began before the first step (the hand was away, or already moving at step 0):
+    # ``reach_start`` is then None or 0 and only the observed part of the reach is known.
+    reach_censored: bool = False
+    # The withdrawal had not ended by the last step (``withdraw_end`` None or T).
+    withdraw_censored: bool = False
 
     @property
     def withdraw_start(self) -> int | None:
         return self.hold_end
+
+    def boundaries(self) -> dict[str, dict[str, Any]]:
+        """Each phase boundary with its state: observed, censored_start (it happened before
+        the recording began), censored_end (after it ended) or absent (no such phase)."""
+        T = len(self.labels)
+        hold = self.has_hold
+
+        def b(step: int | None, state: str) -> dict[str, Any]:
+            return {"step": step, "state": state}
+
+        if not hold:
+            absent = b(None, ABSENT)
+            return {k: absent for k in ("reach_start", "hold_start", "hold_end", "withdraw_end")}
+        return {
+            "reach_start": b(self.reach_start, CENSORED_START)
+            if self.reach_censored
+            else b(self.reach_start, OBSERVED),
+            "hold_start": b(0, CENSORED_START)
+            if self.hold_start is None
+            else b(self.hold_start, OBSERVED),
+            "hold_end": b(T, CENSORED_END) if self.hold_end is None else b(self.hold_end, OBSERVED),
+            "withdraw_end": b(self.withdraw_end, CENSORED_END)
+            if self.withdraw_censored
+            else b(self.withdraw_end, OBSERVED),
+        }
 
     @property
     def has_hold(self) -> bool:
@@ -175,6 +226,7 @@ class Segmentation:
             "labels": self.labels.tolist(),
             "rest_pose": self.rest_pose.tolist(),
             "rest_end": self.rest_end,
+            "boundaries": self.boundaries(),
             "params": self.params.to_dict(),
         }
 
@@ -194,6 +246,17 @@ def step_speed(positions: np.ndarray) -> np.ndarray:
     if len(p) < 2:
         return np.zeros(len(p))
     return np.linalg.norm(np.gradient(p, axis=0), axis=1)
+
+
+def still_steps(smoothed: np.ndarray, rest: np.ndarray, params: SegmentationParams) -> np.ndarray:
+    """Per step, whether the hand is still by ``params.still_measure`` (central differences)."""
+    p = np.asarray(smoothed, dtype=np.float64)
+    if params.still_measure == "radial":
+        dist = np.linalg.norm(p - np.asarray(rest, dtype=np.float64), axis=1)
+        rate = np.abs(np.gradient(dist)) if len(p) > 1 else np.zeros(len(p))
+    else:
+        rate = step_speed(p)
+    return rate < params.still_speed
 
 
 def path_speed(positions: np.ndarray, start: int, end: int, step_period: float) -> float:
@@ -245,25 +308,46 @@ def segment(positions: np.ndarray, params: SegmentationParams = HUMAN_HAND_PARAM
     p = smooth(raw, params.smooth_method, params.smooth_window)
     speed = step_speed(p)
     rest, rest_end = _rest_pose(raw, params)
-    away = np.linalg.norm(p - rest, axis=1) > params.away_threshold
-    still = speed < params.still_speed
+    dist = np.linalg.norm(p - rest, axis=1)
+    away = dist > params.away_threshold
+    still = still_steps(p, rest, params)
+    # Where a reach begins and a withdrawal ends is where the hand starts or stops moving at
+    # all (its speed), whatever the still measure that finds the hold.
+    moving = speed >= params.still_speed
     labels = np.full(T, "rest", dtype="<U8")
 
-    def result(status: str, issues: tuple[str, ...] = (), **b: int | None) -> Segmentation:
+    def result(
+        status: str,
+        issues: tuple[str, ...] = (),
+        censored: tuple[bool, bool] = (False, False),
+        **b: int | None,
+    ) -> Segmentation:
         return Segmentation(
             params, status, issues or ((status,) if status != OK else ()),
             b.get("reach_start"), b.get("hold_start"), b.get("hold_end"), b.get("withdraw_end"),
-            labels, rest, p, speed, rest_end,
+            labels, rest, p, speed, rest_end, censored[0], censored[1],
         )  # fmt: skip
 
+    # Within half a smoothing window of either end the mirrored median repeats samples, so a
+    # moving hand looks still there: a still run lying wholly in that edge cannot be a hold.
+    edge = params.smooth_window // 2 if params.smooth_method != "none" else 0
     excursions = _runs(away)
     if not excursions:
         return result(NO_REACH)
     candidates = []
     for a, b in excursions:
         holds = [
-            (s + a, e + a) for s, e in _runs(still[a : b + 1]) if e - s + 1 >= params.min_hold_steps
+            (s + a, e + a)
+            for s, e in _runs(still[a : b + 1])
+            if e - s + 1 >= params.min_hold_steps and e + a >= edge and s + a <= T - 1 - edge
         ]
+        if params.hold_near_peak is not None and holds:
+            # The hold is where the hand waits for the bump: at the farthest point of the
+            # excursion. A pause part-way out (or back) is part of the reach (withdrawal).
+            peak = float(dist[a : b + 1].max())
+            holds = [
+                (s, e) for s, e in holds if dist[s : e + 1].max() >= peak - params.hold_near_peak
+            ]
         if holds:
             candidates.append((b - a, a, b, holds))
     if not candidates:
@@ -276,10 +360,10 @@ def segment(positions: np.ndarray, params: SegmentationParams = HUMAN_HAND_PARAM
     hold_start: int | None = holds[0][0]
     hold_end: int | None = holds[-1][1] + 1
     rs = a
-    while rs > 0 and not still[rs - 1]:
+    while rs > 0 and moving[rs - 1]:
         rs -= 1
     we = b + 1
-    while we < T and not still[we]:
+    while we < T and moving[we]:
         we += 1
     reach_start: int | None = rs
     withdraw_end: int | None = we
@@ -301,8 +385,17 @@ def segment(positions: np.ndarray, params: SegmentationParams = HUMAN_HAND_PARAM
     labels[rs:hs] = "reach"
     labels[hs:he] = "hold"
     labels[he:we] = "withdraw"
+    # A walk that reached the first (last) step while the hand was moving there, already off
+    # its rest pose, means the movement began before the recording (ended after it): the
+    # boundary is censored. A hand at rest at step 0 (the robot's home is its first row) that
+    # moves from there starts its reach in the recording.
+    def off_rest(i: int) -> bool:
+        return bool(moving[i]) and float(dist[i]) > params.still_speed
+
+    reach_censored = reach_start is None or (rs == 0 and off_rest(0))
+    withdraw_censored = withdraw_end is None or (we == T and off_rest(T - 1))
     return result(
-        issues[0] if issues else OK, tuple(issues),
+        issues[0] if issues else OK, tuple(issues), (reach_censored, withdraw_censored),
         reach_start=reach_start, hold_start=hold_start, hold_end=hold_end, withdraw_end=withdraw_end,
     )  # fmt: skip
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import threading
-from collections import defaultdict
+from collections import Counter, defaultdict
 from dataclasses import asdict, dataclass, field, replace
 from itertools import combinations
 from typing import Any, Literal
@@ -24,9 +24,10 @@ from typing import Any, Literal
 import numpy as np
 from sqlalchemy import func, select
 
-from app.domain import stats
+from app.domain import sensitivity, stats
 from app.domain.features import DiversionPair, manipulation_check, normalise
 from app.domain.laplacian import laplacian_score, select_representative
+from app.domain.segmentation import segment
 from app.domain.tasks import get_task
 from app.storage import repo
 from app.storage.db import Database
@@ -125,6 +126,86 @@ def _task_params(task_name: str, settings: AnalysisSettings):
     return task, params
 
 
+def _scaled(params: Any, scale: float) -> Any:
+    """The task parameters with every segmentation threshold (still speed, away distance, hold
+    tolerance) of both hands multiplied by ``scale``: the grid's threshold axis."""
+    if scale == 1.0 or not hasattr(params, "human"):
+        return params
+
+    def seg(s):
+        return replace(
+            s,
+            still_speed=s.still_speed * scale,
+            away_threshold=s.away_threshold * scale,
+            hold_near_peak=None if s.hold_near_peak is None else s.hold_near_peak * scale,
+        )
+
+    return replace(params, human=seg(params.human), robot=seg(params.robot))
+
+
+def status_counts(values: list[Any]) -> dict[str, Any]:
+    """ok / censored / bound / undefined counts of FeatureValues, undefined split by reason."""
+    counts = Counter(v.status for v in values)
+    reasons = Counter(_reason_kind(v.reason) for v in values if v.status == "undefined")
+    return {
+        "n": len(values),
+        **{k: counts.get(k, 0) for k in ("ok", "censored", "bound", "undefined")},
+        "undefined_by_reason": dict(reasons.most_common()),
+    }
+
+
+def _reason_kind(reason: str | None) -> str:
+    # Reasons name steps ("phase [16, 16)"); the count groups them by what is missing.
+    r = reason or "?"
+    return r.split(" [")[0].split(" (")[0] if "phase [" in r else r
+
+
+PHASE_NAMES = ("reach", "hold", "withdraw", "away")
+
+
+def _phase_bands(labels: list[str]) -> list[dict[str, Any]]:
+    """Runs of one phase label as [start, end) step intervals (rest left out)."""
+    out: list[dict[str, Any]] = []
+    for i, lab in enumerate(labels):
+        if out and out[-1]["phase"] == lab and out[-1]["end"] == i:
+            out[-1]["end"] = i + 1
+        else:
+            out.append({"phase": lab, "start": i, "end": i + 1})
+    return [b for b in out if b["phase"] in PHASE_NAMES]
+
+
+def episode_segmentation(arrays: dict[str, Any], task_name: str = "fistbump") -> dict[str, Any]:
+    """What an episode page draws: each hand's segmentation (phases, boundaries with their
+    state, distance from rest) and every feature with its status, flag and reason."""
+    task, params = _task_params(task_name, AnalysisSettings())
+    hands: dict[str, Any] = {}
+    for hand in ("human", "robot"):
+        key = f"{hand}_hand"
+        if arrays.get(key) is None or not hasattr(params, hand):
+            continue
+        seg = segment(arrays[key], getattr(params, hand))
+        d = seg.to_dict()
+        hands[hand] = {
+            "status": d["status"],
+            "issues": d["issues"],
+            "boundaries": d["boundaries"],
+            "phases": _phase_bands(d["labels"]),
+            "labels": d["labels"],
+            "distance_from_rest": np.linalg.norm(seg.smoothed - seg.rest_pose, axis=1).tolist(),
+            "rest_end": d["rest_end"],
+            "params": d["params"],
+        }
+    features = []
+    for f in task.hbfs + task.rbfs:
+        try:
+            fv = f.compute(arrays, params).to_dict()
+        except (KeyError, TypeError, ValueError, IndexError) as e:
+            fv = {"value": None, "unit": f.unit, "reason": f"cannot be computed: {e}",
+                  "bound": None, "censored": None, "status": "undefined"}  # fmt: skip
+        features.append({"id": f.id, "kind": f.kind, "name": f.name, **fv})
+    return _clean({"hands": hands, "features": features, "params": params.to_dict()})
+
+
 def _clean(x: Any) -> Any:
     """JSON-safe: NaN and inf become None."""
     if isinstance(x, float):
@@ -162,6 +243,10 @@ def hbf_selection(db: Database, study_id: int, settings: AnalysisSettings) -> di
         )
     X = np.asarray(rows, dtype=np.float64).reshape(len(rows), len(hbf_ids))
     undefined = {fid: int(np.isnan(X[:, j]).sum()) for j, fid in enumerate(hbf_ids)}
+    hbf_status = {
+        fid: status_counts([task.feature(fid).compute(e.arrays, params) for e in natural])
+        for fid in hbf_ids
+    }
 
     def score(policy: str) -> dict[str, Any]:
         Xp = X.copy()
@@ -201,6 +286,7 @@ def hbf_selection(db: Database, study_id: int, settings: AnalysisSettings) -> di
         }
 
     main = score(settings.hbf_missing)
+    grid = hbf_sensitivity(natural, task, params, hbf_ids, settings)
     other = "impute_median" if settings.hbf_missing == "drop_rows" else "drop_rows"
     sensitivity = score(other)
     guided = [e for e in data.episodes if e.info.condition.startswith("guided")]
@@ -224,6 +310,8 @@ def hbf_selection(db: Database, study_id: int, settings: AnalysisSettings) -> di
             "n_natural": len(natural),
             "n_demonstrations_scored": main["n_demonstrations"],
             "undefined_per_hbf": undefined,
+            "status_counts": hbf_status,
+            "grid": grid,
             "detail": main,
             "sensitivity": sensitivity,
             "curation": {
@@ -240,6 +328,47 @@ def hbf_selection(db: Database, study_id: int, settings: AnalysisSettings) -> di
                 "task_params": params.to_dict() if hasattr(params, "to_dict") else None,
             },
         }
+    )
+
+
+def hbf_sensitivity(
+    natural: list[LoadedEpisode], task, params, hbf_ids: list[str], settings: AnalysisSettings
+) -> dict[str, Any]:
+    """The Laplacian Score over the grid of open choices (app.domain.sensitivity)."""
+    matrices = {}
+    for cens in sensitivity.HBF_GRID["censored"]:
+        for dt in sensitivity.HBF_GRID["step_period"]:
+            p = (
+                replace(params, censored=cens, step_period=dt)
+                if hasattr(params, "censored")
+                else params
+            )
+            matrices[(cens, dt)] = np.asarray(
+                [
+                    [np.nan if (v := task.feature(f).compute(e.arrays, p).value) is None else v
+                     for f in hbf_ids]
+                    for e in natural
+                ],
+                dtype=np.float64,
+            ).reshape(len(natural), len(hbf_ids))  # fmt: skip
+    default = sensitivity.HbfDefault(
+        scaling=settings.scaling,
+        k=settings.k if settings.k in sensitivity.HBF_GRID["k"] else settings.k,
+        t="mean_edge_sq" if settings.t is None else settings.t,
+        censored=settings.censored,
+        step_period=getattr(params, "step_period", 0.05),
+        selection=settings.selection,
+        n_rep=settings.n_rep,
+        missing=settings.hbf_missing,
+    )
+    return sensitivity.hbf_grid(matrices, hbf_ids, default)
+
+
+def _rbf_grid(compute, settings: AnalysisSettings) -> dict[str, Any]:
+    return sensitivity.rbf_grid(
+        compute,
+        alpha=settings.alpha,
+        default={"censored": settings.censored, "normalisation": settings.normalisation},
     )
 
 
@@ -319,6 +448,29 @@ def rbf_interpreter(db: Database, study_id: int, settings: AnalysisSettings) -> 
         if {"normal", "diversion"} <= m.keys()
     ]
     check = manipulation_check(pairs, task, params)
+    runs_of = [m for _, m in sorted(runs.items())]
+    rbf_status = {
+        f.id: status_counts(
+            [f.compute(m[mode].arrays, params) for m in runs_of for mode in m
+             if m[mode].info.condition.endswith(f":{f.id}")]
+        )
+        for f in task.rbfs
+    }  # fmt: skip
+
+    def grid_values(scale: float, censored: str):
+        p = _scaled(
+            replace(params, censored=censored) if hasattr(params, "censored") else params, scale
+        )
+        out = {}
+        for f in task.rbfs:
+            out[f"{f.id}: normal vs diversion"] = [
+                (f.compute(m["normal"].arrays, p).value, f.compute(m["diversion"].arrays, p).value)
+                for (pid, rbf), m in sorted(runs.items())
+                if rbf == f.id and {"normal", "diversion"} <= m.keys()
+            ]
+        return out
+
+    grid = _rbf_grid(grid_values, settings)
     for c in check.values():
         # Name participants as the rest of the results do.
         for row in c.get("subjects", []) if isinstance(c, dict) else []:
@@ -360,6 +512,8 @@ def rbf_interpreter(db: Database, study_id: int, settings: AnalysisSettings) -> 
             "n_ratings": sum(len(v) for v in ratings.values()),
             "manipulation_check": manip,
             "manipulation_within_run": within_run_check(data.episodes, task, params),
+            "status_counts": rbf_status,
+            "grid": grid,
             "rbf_definitions": [f.describe() for f in task.rbfs],
             "left_out": data.left_out,
             "settings": {
@@ -465,6 +619,30 @@ def evaluation(
         return out
 
     likert = by_policy(lambda e: _rating_of(ratings, e.info.id))
+    rbf_status = {
+        f.id: {
+            pol: status_counts([f.compute(by[w][pol].arrays, params) for w in who if pol in by[w]])
+            for pol in POLICIES
+        }
+        for f in task.rbfs
+    }
+
+    def grid_values(scale: float, censored: str):
+        p = _scaled(
+            replace(params, censored=censored) if hasattr(params, "censored") else params, scale
+        )
+        out = {}
+        for rid in rbf_ids:
+            f = task.feature(rid)
+            vals = {
+                pol: [f.compute(by[w][pol].arrays, p).value if pol in by[w] else None for w in who]
+                for pol in POLICIES
+            }
+            for a, b in pairs_of:
+                out[f"{rid}: {a} vs {b}"] = list(zip(vals[a], vals[b], strict=True))
+        return out
+
+    grid = _rbf_grid(grid_values, settings)
     rbf: dict[str, Any] = {}
     for rid in rbf_ids:
         f = task.feature(rid)
@@ -499,6 +677,8 @@ def evaluation(
             "n_ratings": sum(len(v) for v in ratings.values()),
             "rbf": rbf,
             "rbf_selection": rbf_note,
+            "status_counts": rbf_status,
+            "grid": grid,
             "imitation_error": imitation,
             "left_out": data.left_out,
             "settings": {

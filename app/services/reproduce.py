@@ -102,6 +102,8 @@ def reproduce(
                 "representative": hbf["representative"],
                 "n_demonstrations_scored": hbf["n_demonstrations_scored"],
                 "undefined_per_hbf": hbf["undefined_per_hbf"],
+                "status_counts": hbf["status_counts"],
+                "grid": hbf["grid"],
                 "selection": hbf["detail"]["selection"],
                 "sensitivity": {
                     k: hbf["sensitivity"][k]
@@ -122,6 +124,11 @@ def reproduce(
                 },
                 "influential": rbf["influential"],
                 "n_ratings": rbf["n_ratings"],
+                "status_counts": {
+                    "rbf_interpretation": rbf["status_counts"],
+                    "evaluation": ev["status_counts"],
+                },
+                "grid": {"rbf_interpretation": rbf["grid"], "evaluation": ev["grid"]},
                 "evaluation": _evaluation_summary(ev),
                 "evaluation_without_flagged": {
                     "flags": list(flags),

@@ -168,6 +168,19 @@ def episode(episode_id: int, s: Session = Depends(read_session)) -> dict:
     }
 
 
+@router.get("/episodes/{episode_id}/segmentation", responses=NOT_FOUND)
+def episode_segmentation(episode_id: int, s: Session = Depends(read_session)) -> dict:
+    """The episode page's segmentation, as JSON: each hand's phases and boundaries (with their
+    state: observed, censored_start, censored_end, absent) and every HBF/RBF with its status."""
+    from app.services.analyses import episode_segmentation as seg_of
+
+    info = repo.get_episode_info(s, episode_id)
+    if info is None:
+        raise HTTPException(404, f"episode {episode_id} not found")
+    study = s.get(Study, info.study_id)
+    return {"episode_id": episode_id, **seg_of(repo.episode_arrays(s, episode_id), study.task)}
+
+
 @router.get(
     "/studies/{study_id}/export",
     response_class=StreamingResponse,

@@ -11,6 +11,7 @@ from markupsafe import Markup
 from sqlalchemy.orm import Session
 
 from app.config import ROOT
+from app.services.analyses import episode_segmentation
 from app.services.outcomes import outcomes_summary
 from app.storage import repo
 from app.storage.models import Study
@@ -37,6 +38,9 @@ def fmt_num(v: object, digits: int = 3) -> str:
 
 templates.env.filters["num"] = fmt_num
 router = APIRouter(include_in_schema=False)
+
+
+PHASE_COLOURS = {"reach": "#1f77b4", "hold": "#2ca02c", "withdraw": "#ff7f0e", "away": "#d62728"}
 
 
 def _with_charts(summary: dict[str, Any]) -> dict[str, Any]:
@@ -90,6 +94,24 @@ def episode_page(
     a = repo.episode_arrays(s, episode_id)
     t = [float(x) * info.step_period for x in a["t"]]
     charts = []
+    study = s.get(Study, info.study_id)
+    seg = episode_segmentation(a, study.task if study else "fistbump")
+    for hand, h in seg["hands"].items():
+        bands = [
+            (b["start"] * info.step_period, b["end"] * info.step_period, b["phase"],
+             PHASE_COLOURS[b["phase"]])
+            for b in h["phases"]
+        ]  # fmt: skip
+        charts.append(
+            line_chart(
+                [(f"{hand} hand: distance from rest", h["distance_from_rest"])],
+                t,
+                f"{hand.capitalize()} hand phases ({h['status']})",
+                "time (s, nominal)",
+                "m",
+                bands=bands,
+            )
+        )
     hh, rh = a["human_hand"], a["robot_hand"]
     if hh is not None or rh is not None:
         series = []
@@ -140,5 +162,7 @@ def episode_page(
             )
         )
     return templates.TemplateResponse(
-        request, "episode.html", {"e": info, "charts": [Markup(c) for c in charts]}
+        request,
+        "episode.html",
+        {"e": info, "charts": [Markup(c) for c in charts], "seg": seg},
     )

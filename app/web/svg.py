@@ -33,8 +33,11 @@ def line_chart(
     y_label: str = "",
     width: int = 560,
     height: int = 260,
+    bands: Sequence[tuple[float, float, str, str]] = (),
 ) -> str:
-    """Lines with gaps where a value is None; returns an <svg> element."""
+    """Lines with gaps where a value is None; returns an <svg> element. ``bands`` are shaded
+    x intervals (start, end, label, colour) drawn behind the lines, e.g. a segmentation's
+    phases."""
     pad_l, pad_r, pad_t, pad_b = 56, 12, 26, 40
     values = [v for _, ys in series for v in ys if v is not None and math.isfinite(v)]
     n = max((len(ys) for _, ys in series), default=0)
@@ -59,6 +62,16 @@ def line_chart(
         f'<text x="{pad_l}" y="16" font-size="13" font-weight="bold">{escape(title)}</text>',
         f'<rect x="{pad_l}" y="{pad_t}" width="{pw}" height="{ph}" fill="none" stroke="#bbb"/>',
     ]
+    for b0, b1, label, color in bands:
+        x0, x1 = px(max(b0, x_lo)), px(min(b1, x_hi))
+        if x1 <= x0:
+            continue
+        parts.append(
+            f'<rect class="band" x="{x0:.1f}" y="{pad_t}" width="{x1 - x0:.1f}" height="{ph}" '
+            f'fill="{color}" fill-opacity="0.18"><title>{escape(label)}</title></rect>'
+            f'<text x="{(x0 + x1) / 2:.1f}" y="{pad_t + ph - 4}" font-size="9" '
+            f'text-anchor="middle" fill="#555">{escape(label)}</text>'
+        )
     for tv in _ticks(y_lo, y_hi):
         parts.append(
             f'<line x1="{pad_l}" x2="{pad_l + pw}" y1="{py(tv):.1f}" y2="{py(tv):.1f}" stroke="#eee"/>'

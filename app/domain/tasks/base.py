@@ -30,13 +30,32 @@ class FeatureValue:
     unit: str
     reason: str | None = None
     bound: str | None = None
+    # A velocity measured over only the observed part of its phase: "start" (the phase began
+    # before the recording), "end" (it ended after) or "both". The value is kept, flagged.
+    censored: str | None = None
+
+    @property
+    def status(self) -> str:
+        """ok | censored | bound | undefined: how far the recording supports the value."""
+        if self.value is None:
+            return "undefined"
+        if self.bound:
+            return "bound"
+        return "censored" if self.censored else "ok"
 
     @property
     def defined(self) -> bool:
         return self.value is not None
 
     def to_dict(self) -> dict[str, Any]:
-        return {"value": self.value, "unit": self.unit, "reason": self.reason, "bound": self.bound}
+        return {
+            "value": self.value,
+            "unit": self.unit,
+            "reason": self.reason,
+            "bound": self.bound,
+            "censored": self.censored,
+            "status": self.status,
+        }
 
 
 @dataclass(frozen=True)

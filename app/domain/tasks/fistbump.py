@@ -63,7 +63,10 @@ class FistBumpParams:
     human: SegmentationParams = HUMAN_HAND_PARAMS
     robot: SegmentationParams = ROBOT_HAND_PARAMS
     step_period: float = STEP_PERIOD
-    censored: str = "undefined"  # "undefined" | "bound": delays whose onset the recording misses
+    # What a value whose phase the recording only partly shows becomes: "bound" keeps it (a
+    # velocity over the observed part, flagged; a duration or delay as a lower or upper bound),
+    # "undefined" drops it.
+    censored: str = "bound"
     hip_reference: str = "mean"  # "mean" | "first": RBF-4 deviation from what
     anchor: tuple[float, float, float] = (0.016, -0.156, 0.59)  # robot home in the base frame
 
@@ -100,13 +103,65 @@ def _why(seg: Segmentation, hand: str, needs: str) -> str:
     return f"{hand} hand: {seg.status} ({needs} not observed)"
 
 
-def _phase_speed(seg: Segmentation, start: int, end: int, hand: str, dt: float) -> FeatureValue:
+def _absent(seg: Segmentation, hand: str, unit: str) -> FeatureValue | None:
+    """Undefined when the recording holds no hold phase at all (no excursion, or one that never
+    stops): every fist-bump phase is placed around the hold."""
+    if not seg.has_hold:
+        return FeatureValue(None, unit, f"{hand} hand: {seg.status} (no hold in the recording)")
+    return None
+
+
+def _phase_speed(
+    seg: Segmentation, start: int, end: int, hand: str, dt: float, censored: str | None, p
+) -> FeatureValue:
     if end <= start:
         # The hand crossed the away threshold without one step above still_speed.
         return FeatureValue(
             None, SPEED_UNIT, f"{hand} hand: phase [{start}, {end}) has no moving step"
         )
-    return FeatureValue(path_speed(seg.smoothed, start, end, dt), SPEED_UNIT)
+    if censored and p.censored == "undefined":
+        return FeatureValue(
+            None, SPEED_UNIT, f"{hand} hand: phase censored at the {censored} (censored=undefined)"
+        )
+    reason = (
+        f"measured over the observed part only: the phase is censored at the {censored}"
+        if censored
+        else None
+    )
+    return FeatureValue(
+        path_speed(seg.smoothed, start, end, dt), SPEED_UNIT, reason, None, censored
+    )
+
+
+def _reach_speed(seg: Segmentation, hand: str, p: FistBumpParams) -> FeatureValue:
+    absent = _absent(seg, hand, SPEED_UNIT)
+    if absent:
+        return absent
+    if seg.hold_start is None:
+        return FeatureValue(
+            None, SPEED_UNIT, f"{hand} hand: already holding at step 0 (no reach in the recording)"
+        )
+    start = seg.reach_start if seg.reach_start is not None else 0
+    return _phase_speed(
+        seg, start, seg.hold_start, hand, p.step_period,
+        "start" if seg.reach_censored else None, p,
+    )  # fmt: skip
+
+
+def _withdraw_speed(seg: Segmentation, hand: str, p: FistBumpParams) -> FeatureValue:
+    absent = _absent(seg, hand, SPEED_UNIT)
+    if absent:
+        return absent
+    T = len(seg.labels)
+    if seg.hold_end is None:
+        return FeatureValue(
+            None, SPEED_UNIT,
+            f"{hand} hand: still holding at the last step (no withdrawal in the recording)",
+        )  # fmt: skip
+    end = seg.withdraw_end if seg.withdraw_end is not None else T
+    return _phase_speed(
+        seg, seg.hold_end, end, hand, p.step_period, "end" if seg.withdraw_censored else None, p
+    )
 
 
 # -- HBFs -------------------------------------------------------------------------------------
@@ -114,17 +169,30 @@ def _phase_speed(seg: Segmentation, start: int, end: int, hand: str, dt: float) 
 
 def hbf1_reach_velocity(arrays: Arrays, params: FistBumpParams | None = None) -> FeatureValue:
     p = _params(params)
-    s = human_segmentation(arrays, p)
-    if s.reach_start is None or s.hold_start is None:
-        return FeatureValue(None, SPEED_UNIT, _why(s, "human", "reach start and hold start"))
-    return _phase_speed(s, s.reach_start, s.hold_start, "human", p.step_period)
+    return _reach_speed(human_segmentation(arrays, p), "human", p)
 
 
 def hbf2_hold_duration(arrays: Arrays, params: FistBumpParams | None = None) -> FeatureValue:
     p = _params(params)
     s = human_segmentation(arrays, p)
+    absent = _absent(s, "human", TIME_UNIT)
+    if absent:
+        return absent
     if s.hold_start is None or s.hold_end is None:
-        return FeatureValue(None, TIME_UNIT, _why(s, "human", "hold start and end"))
+        if p.censored == "undefined":
+            return FeatureValue(None, TIME_UNIT, _why(s, "human", "hold start and end"))
+        where = " and ".join(
+            w
+            for w, missing in (
+                ("before step 0", s.hold_start is None),
+                ("past the end", s.hold_end is None),
+            )
+            if missing
+        )
+        return FeatureValue(
+            len(s.hold_steps()) * p.step_period, TIME_UNIT,
+            f"the hold goes on {where}: lower bound (the observed hold)", bound="lower",
+        )  # fmt: skip
     return FeatureValue((s.hold_end - s.hold_start) * p.step_period, TIME_UNIT)
 
 
@@ -138,10 +206,7 @@ def hbf3_bump_height(arrays: Arrays, params: FistBumpParams | None = None) -> Fe
 
 def hbf4_withdraw_velocity(arrays: Arrays, params: FistBumpParams | None = None) -> FeatureValue:
     p = _params(params)
-    s = human_segmentation(arrays, p)
-    if s.hold_end is None or s.withdraw_end is None:
-        return FeatureValue(None, SPEED_UNIT, _why(s, "human", "withdraw start and end"))
-    return _phase_speed(s, s.hold_end, s.withdraw_end, "human", p.step_period)
+    return _withdraw_speed(human_segmentation(arrays, p), "human", p)
 
 
 # -- RBFs -------------------------------------------------------------------------------------
@@ -152,10 +217,24 @@ def rbf1_reach_delay(arrays: Arrays, params: FistBumpParams | None = None) -> Fe
     h, r = human_segmentation(arrays, p), robot_segmentation(arrays, p)
     if r.reach_start is None:
         return FeatureValue(None, TIME_UNIT, _why(r, "robot", "reach start"))
-    if h.reach_start is None:
-        if p.censored == "bound" and h.has_hold:
+    if not h.has_hold:
+        return FeatureValue(None, TIME_UNIT, _why(h, "human", "reach"))
+    if r.reach_censored and r.reach_start == 0:
+        # The robot moved at step 0: its onset is at or before step 0.
+        if h.reach_censored:
+            return FeatureValue(None, TIME_UNIT, "both reaches began before step 0")
+        if p.censored == "undefined":
+            return FeatureValue(None, TIME_UNIT, "robot reach began before step 0")
+        return FeatureValue(
+            -h.reach_start * p.step_period, TIME_UNIT,
+            "robot reach began before step 0: upper bound (robot onset taken as step 0)",
+            bound="upper",
+        )  # fmt: skip
+    if h.reach_censored:
+        if p.censored == "bound":
+            onset = h.reach_start or 0
             return FeatureValue(
-                r.reach_start * p.step_period, TIME_UNIT,
+                (r.reach_start - onset) * p.step_period, TIME_UNIT,
                 "human reach began before step 0: lower bound (human onset taken as step 0)",
                 bound="lower",
             )  # fmt: skip
@@ -165,10 +244,7 @@ def rbf1_reach_delay(arrays: Arrays, params: FistBumpParams | None = None) -> Fe
 
 def rbf2_reach_velocity(arrays: Arrays, params: FistBumpParams | None = None) -> FeatureValue:
     p = _params(params)
-    r = robot_segmentation(arrays, p)
-    if r.reach_start is None or r.hold_start is None:
-        return FeatureValue(None, SPEED_UNIT, _why(r, "robot", "reach start and hold start"))
-    return _phase_speed(r, r.reach_start, r.hold_start, "robot", p.step_period)
+    return _reach_speed(robot_segmentation(arrays, p), "robot", p)
 
 
 def robot_hand_base(arrays: Arrays, params: FistBumpParams | None = None) -> np.ndarray:
@@ -186,12 +262,13 @@ def rbf3_position_offset(arrays: Arrays, params: FistBumpParams | None = None) -
         return FeatureValue(None, "m", _why(h, "human", "hold"))
     if not r.has_hold:
         return FeatureValue(None, "m", _why(r, "robot", "hold"))
-    both = np.intersect1d(h.hold_steps(), r.hold_steps())
-    if len(both) == 0:
-        return FeatureValue(None, "m", "human and robot never hold at the same step")
-    robot = robot_hand_base(arrays, p)
-    human = np.asarray(arrays["human_hand"], dtype=np.float64)
-    return FeatureValue(float(np.linalg.norm(human[both] - robot[both], axis=1).mean()), "m")
+    # Where each fist was held for the bump: the mean position over its own hold. The two holds
+    # need not overlap in time (the human often starts to withdraw as the robot's fist arrives);
+    # when they do not meet at the same step, that is a timing matter (RBF-1, RBF-6), not an
+    # offset of the positions.
+    robot = robot_hand_base(arrays, p)[r.hold_steps()].mean(axis=0)
+    human = np.asarray(arrays["human_hand"], dtype=np.float64)[h.hold_steps()].mean(axis=0)
+    return FeatureValue(float(np.linalg.norm(human - robot)), "m")
 
 
 def rbf4_torso_movement(arrays: Arrays, params: FistBumpParams | None = None) -> FeatureValue:
