@@ -465,7 +465,15 @@ class DelayWithdraw(_HoldThenDelay):
         # episodes, a "left the hold by human_onset_distance" detector in only 44, at the same
         # median detection lag of 3 steps (tests/test_diversion.py).
         seg = self._human_seg()
-        return None if seg is None or seg.hold_end is None else seg.hold_end + self._human_start
+        if seg is None or seg.hold_end is None:
+            return None
+        # The stream so far cannot know that a farther hold is still to come, so a pause on the
+        # way out would look like the hold: only a hold end after which the hand is heading
+        # back toward rest counts.
+        dist = np.linalg.norm(seg.smoothed - seg.rest_pose, axis=1)
+        if dist[-1] > dist[seg.hold_end - 1] - self.params.features.human.still_speed:
+            return None
+        return seg.hold_end + self._human_start
 
 
 class SlowReach(Diversion):
@@ -542,7 +550,9 @@ class SlowReach(Diversion):
         (1 − r) v_nor.
         """
         p = self.params.features
-        v_nor = path_speed(seg.smoothed, seg.reach_start, seg.hold_start, p.step_period)
+        v_nor = path_speed(
+            seg.smoothed, seg.reach_start, seg.hold_start, p.step_period, p.robot.jitter_floor
+        )
         target = (1.0 - self.r) * v_nor
         s0, s_end = self.s, float(seg.hold_start)
         perf = np.asarray(self._perf)
@@ -565,7 +575,9 @@ class SlowReach(Diversion):
                 continue
             if sim.hold_start <= sim.reach_start:
                 continue
-            v = path_speed(sim.smoothed, sim.reach_start, sim.hold_start, p.step_period)
+            v = path_speed(
+                sim.smoothed, sim.reach_start, sim.hold_start, p.step_period, p.robot.jitter_floor
+            )
             if best is None or abs(v - target) < best[0]:
                 best = (abs(v - target), n, v)
         if best is None:

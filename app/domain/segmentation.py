@@ -25,20 +25,55 @@ time reversal once the preferred rest end is swapped too, so reversing a traject
    start raised (evaluation subject 3, guided_collect). Approach: -X (toward the robot) for the
    human hand in the robot base frame, +z (raised) for the robot hand in any frame.
 4. An *excursion* is a maximal run of steps farther than ``away_threshold`` from rest. A *still*
-   step has speed below ``still_speed``. A hold is a run of at least ``min_hold_steps`` still
-   steps inside an excursion. The excursion used is the longest one that contains a hold.
-5. hold_start = first step of the first hold run; hold_end (= withdraw_start) = one past the last
-   step of the last hold run, so a brief movement at the bump itself stays inside the hold.
-   reach_start = walking back from the excursion's first step over moving (non-still) steps;
-   withdraw_end = walking forward from its last step over moving steps (both exclusive ends).
+   step has its distance from rest changing by less than ``still_speed`` per step
+   (``still_measure="radial"``, both hands; "speed" compares the full speed instead). A hold is
+   a run of at least ``min_hold_steps`` still steps inside an excursion, not wholly within half
+   a smoothing window of either end (there the mirrored median repeats samples and a moving
+   hand looks still), and - with ``hold_near_peak`` set - within that distance of the farthest
+   point at which the hand is held still. The excursion used is the longest one with a hold.
+5. hold_start = first step of the hold; hold_end (= withdraw_start) = one past its last step.
+   The hold is the run holding the farthest still point, joined by neighbouring hold runs
+   across at most ``hold_gap_steps`` moving steps (a brief movement at the bump stays inside
+   the hold; a later pause does not join it). reach_start = walking back from the excursion's
+   first step over moving steps (speed at least ``still_speed``); withdraw_end = walking forward
+   from its last step over moving steps (both exclusive ends).
 
 Phase intervals are half-open: reach = [reach_start, hold_start), hold = [hold_start, hold_end),
-withdraw = [hold_end, withdraw_end). A boundary the recording does not show is ``None``, never a
-guess: a hand already away from rest at step 0 gives reach_start None
-("starts_away_from_rest"; hold_start is None too if the hand is already still at step 0); one
-still away at the last step gives withdraw_end None ("never_withdraws"; hold_end is None too if
-the hand is still holding at the last step). A hand inside the rest zone but moving at step 0
-gets reach_start 0 (and symmetrically withdraw_end T): its position bounds the error to a step.
+withdraw = [hold_end, withdraw_end). Each boundary has a state (``boundaries()``): *observed*,
+*censored_start* (it happened before the recording began), *censored_end* (after it ended) or
+*absent* (no hold, so no phases). A hand already away from rest at step 0 gives reach_start None
+(censored_start, issue "starts_away_from_rest"; hold_start is None too if it is already
+holding); a walk back that reaches step 0 while the hand moves there, already off its rest pose,
+is censored_start as well (reach_start 0). Symmetrically at the end ("never_withdraws"). The
+features use the states (app.domain.tasks.fistbump): a velocity is measured over the observed
+part of its phase and flagged, a duration or delay with a censored boundary is a bound, and a
+value is undefined only when its phase is not in the recording.
+
+Why radial stillness at the farthest point (reviewed against every published episode with
+``scripts/segmentation_review.py``, which lists each episode's boundary states and draws each
+one with an undefined feature). With the earlier rule (full speed below 0.02 m/step for 3 steps,
+the first such run in the excursion) 13 of the 60 natural demonstrations had "no hold". Drawn,
+most of them plainly hold: the distance from rest stays on a plateau for 5-11 steps while the
+tracked wrist jitters sideways at 3-7 cm/step (MediaPipe), or the bump is a turn-around at the
+farthest point lasting 1-2 steps (the contact itself). What the definitions need is that the
+fist stops *approaching* the partner, which the radial rate measures and sideways jitter does
+not; a turn-around at the apex is a hold of one step (a brief bump has a short HBF-2, not an
+undefined one), so ``min_hold_steps`` = 1 once only still runs near the farthest held point
+count. That condition also fixes the other failure the drawings showed: the first still run
+was often a pause part-way out (or the mirrored-median plateau at step 0), which ended the reach
+too early and made "already holding at step 0" out of a visible reach. The robot arm needs the
+same radial measure: the wizard's hold creeps sideways at 1-3 cm/step, which the full speed
+called moving ("no_hold" in 8 natural sessions), while a diverted slow reach (RBF-2, 0.013-0.04
+m/step, nearly all of it radial) still moves.
+
+What stays undefined, checked by eye (natural demonstrations): HBF-2, HBF-3 and HBF-4 are
+defined in all 60 (9 hold durations are lower bounds, 1 withdrawal velocity censored at the
+end). HBF-1 is undefined in 11: in 9 the hand is already held out at step 0 (a plateau from the
+first row on), so there is no reach in the recording, and in 2 it barely leaves the away zone
+(it hovers 0.08-0.17 m from rest and creeps out without one moving step before its plateau). So
+all four HBFs are defined in 49 of the 60; the other 11 lack a reach the recording never saw,
+and inventing one would be a guess. The robot hand of one evaluation guided-BC run never leaves
+home (no reach). These are the recordings, not the rules.
 
 Threshold defaults, from the published data (speeds of the median-5 smoothed trajectories) and
 first principles; speeds are in m/step because the true sampling period is unknown
@@ -58,10 +93,14 @@ first principles; speeds are in m/step because the true sampling period is unkno
   home after the withdrawal (90th percentile of the start-end distance), so ``away_threshold`` =
   0.15 m. There is no tracking noise to remove, and the robot often starts moving at step 1, so it
   is not smoothed and its rest pose is the first row (``rest_steps`` = 1).
-* ``min_hold_steps`` = 3 for the human: a speed minimum at a turn-around lasts 1-2 steps after
-  smoothing, and the authors' own RBF-6 diversion treats "still for 3 steps" as holding
-  (DATA-FORMAT.md §4). 2 for the robot: its positions carry no noise, so two consecutive steps
-  under 1 cm/step are already a stop, and the wizard's bump is often that brief.
+* ``min_hold_steps`` = 1 for both hands, with ``hold_near_peak`` = ``away_threshold`` (0.08 m
+  human, 0.15 m robot): a still step at the farthest held point is the bump (see above); a pause
+  farther than that below it belongs to the reach or the withdrawal.
+* ``jitter_floor``: a step that moves less than this is tracking jitter and adds no time to a
+  phase's mean speed: 5 mm/step for the human (about 3x the smoothed rest median of 1.6 mm/step),
+  2.5 mm/step for the robot (its rest 95th percentile is 1.7 mm/step). With it a boundary placed a
+  step early or late does not change a velocity (a plain mean over a 6-step reach would change
+  by 14 %).
 """
 
 from __future__ import annotations
@@ -102,6 +141,11 @@ class SegmentationParams:
     # Only still runs within this distance (m) of the excursion's farthest point make the hold;
     # None: any still run inside the excursion.
     hold_near_peak: float | None = None
+    # A step moving less than this (m/step) is tracking jitter, not movement: it adds no time
+    # to a phase's mean speed (path_speed's moving_above).
+    jitter_floor: float = 0.005
+    # Hold runs near the farthest one join the hold across at most this many moving steps.
+    hold_gap_steps: int = 2
     rest_from: str = "end"  # "start" | "end": the end of the episode whose pose is rest
     rest_steps: int = 5  # steps at that end whose median is the rest pose
     # Direction from rest toward the partner. When given and the preferred end lies farther
@@ -145,6 +189,7 @@ HUMAN_HAND_PARAMS = SegmentationParams(
 ROBOT_HAND_PARAMS = SegmentationParams(
     smooth_method="none",
     still_measure="radial",
+    jitter_floor=0.0025,
     still_speed=0.01,
     away_threshold=0.15,
     min_hold_steps=1,
@@ -259,13 +304,30 @@ def still_steps(smoothed: np.ndarray, rest: np.ndarray, params: SegmentationPara
     return rate < params.still_speed
 
 
-def path_speed(positions: np.ndarray, start: int, end: int, step_period: float) -> float:
-    """Mean speed over [start, end): path length of the steps start..end divided by its time."""
+def path_speed(
+    positions: np.ndarray,
+    start: int,
+    end: int,
+    step_period: float,
+    moving_above: float | None = None,
+) -> float:
+    """Mean speed over [start, end): path length of the steps start..end divided by its time.
+
+    ``moving_above``: count only the steps that move at least this far (m/step), length and
+    time alike: the mean speed *while moving*. A phase boundary found a step early or late then
+    adds or drops a still step without changing the speed (over a 6-step reach, one still step
+    more would lower a plain mean by 14 %).
+    """
     p = np.asarray(positions, dtype=np.float64)[start : end + 1]
     n = len(p) - 1
     if n < 1:
         raise ValueError("a speed needs at least one step")
-    return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum() / (n * step_period))
+    d = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    if moving_above is not None:
+        moving = d >= moving_above
+        if moving.any():
+            return float(d[moving].sum() / (int(moving.sum()) * step_period))
+    return float(d.sum() / (n * step_period))
 
 
 def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -281,6 +343,18 @@ def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
     if start is not None:
         out.append((start, len(mask) - 1))
     return out
+
+
+def _cluster(runs: list[tuple[int, int]], dist: np.ndarray, gap: int) -> list[tuple[int, int]]:
+    """The run holding the farthest point and its neighbours closer than ``gap`` moving steps:
+    a brief movement at the bump stays inside the hold, a later pause does not join it."""
+    best = max(range(len(runs)), key=lambda i: float(dist[runs[i][0] : runs[i][1] + 1].max()))
+    lo = hi = best
+    while lo > 0 and runs[lo][0] - runs[lo - 1][1] - 1 <= gap:
+        lo -= 1
+    while hi < len(runs) - 1 and runs[hi + 1][0] - runs[hi][1] - 1 <= gap:
+        hi += 1
+    return runs[lo : hi + 1]
 
 
 def _rest_pose(p: np.ndarray, params: SegmentationParams) -> tuple[np.ndarray, str]:
@@ -342,12 +416,14 @@ def segment(positions: np.ndarray, params: SegmentationParams = HUMAN_HAND_PARAM
             if e - s + 1 >= params.min_hold_steps and e + a >= edge and s + a <= T - 1 - edge
         ]
         if params.hold_near_peak is not None and holds:
-            # The hold is where the hand waits for the bump: at the farthest point of the
-            # excursion. A pause part-way out (or back) is part of the reach (withdrawal).
-            peak = float(dist[a : b + 1].max())
+            # The hold is where the hand waits for the bump: the farthest from rest that it is
+            # held still. A pause part-way out (or back) is part of the reach (withdrawal); a
+            # far point the hand only passes through (or a tracking glitch) is not a hold.
+            peak = max(float(dist[s : e + 1].max()) for s, e in holds)
             holds = [
                 (s, e) for s, e in holds if dist[s : e + 1].max() >= peak - params.hold_near_peak
             ]
+            holds = _cluster(holds, dist, params.hold_gap_steps)
         if holds:
             candidates.append((b - a, a, b, holds))
     if not candidates:
@@ -385,6 +461,7 @@ def segment(positions: np.ndarray, params: SegmentationParams = HUMAN_HAND_PARAM
     labels[rs:hs] = "reach"
     labels[hs:he] = "hold"
     labels[he:we] = "withdraw"
+
     # A walk that reached the first (last) step while the hand was moving there, already off
     # its rest pose, means the movement began before the recording (ended after it): the
     # boundary is censored. A hand at rest at step 0 (the robot's home is its first row) that

@@ -16,17 +16,26 @@ Feature choices (all in :class:`FistBumpParams`):
 * Phases come from :mod:`app.domain.segmentation`, the human hand from ``human_hand`` (robot base
   frame, Z = height), the robot hand from ``robot_hand``.
 * HBF-1/HBF-4 and RBF-2 are path length / time over the phase, on the smoothed trajectory (raw
-  MediaPipe jitter would add path length that the hand never travelled).
+  MediaPipe jitter would add path length that the hand never travelled), counting only steps
+  that move more than the hand's ``jitter_floor`` (the mean speed while moving). A phase that
+  began before the recording (or ends after it) is measured over its observed part and kept,
+  flagged ``censored`` ("start" / "end"); a phase not in the recording at all (already holding
+  at step 0, still holding at the end) gives None with the reason.
+* HBF-2 with a hold censored at either end is the observed hold, a lower bound.
 * HBF-3 and RBF-5 average over the hold steps the recording shows, also when the hold began before
   step 0 or lasts past the end: a level, unlike a duration, is not biased by censoring.
 * Delays (RBF-1, RBF-6) need both onsets. When the human's reach began before the recording (or
-  the robot has not withdrawn by the last step) the delay is only bounded; by default it is then
-  None, and with ``censored="bound"`` the bound is returned with ``bound="lower"``.
-* RBF-3 compares the human wrist (``human_hand``, whose frame assumes the subject's hip 0.75 m in
-  front of the robot and 0.9 m high; never measured) with the robot hand rotated into the base
-  frame by the session heading (:func:`robot_hand_in_base_frame`, anchored at the median home
-  position of the near-origin sessions). The distance is therefore approximate in absolute terms,
-  with errors of several cm common to both runs of a subject; within-subject differences (the
+  the robot has not withdrawn by the last step) the delay is a lower bound (``bound="lower"``);
+  a robot reach under way at step 0 makes RBF-1 an upper bound.
+* ``censored="bound"`` (default) keeps censored and bounded values; ``"undefined"`` drops them.
+* RBF-3 is the distance between where the human fist is held (the mean of ``human_hand`` over the
+  human's hold; that frame assumes the subject's hip 0.75 m in front of the robot and 0.9 m high,
+  never measured) and where the robot fist is held (the mean over the robot's hold, rotated into
+  the base frame by the session heading, :func:`robot_hand_in_base_frame`, anchored at the median
+  home position of the near-origin sessions). The two holds need not overlap in time: in 4 of the
+  16 Wizard-of-Oz runs the human starts to withdraw as the robot's fist arrives, which is a matter
+  of timing (RBF-1, RBF-6), not of position. The distance is approximate in absolute terms, with
+  errors of several cm common to both runs of a subject; within-subject differences (the
   manipulation check) are what it supports.
 * RBF-4 is the mean absolute deviation of HipRoll from its *episode mean* (``hip_reference``):
   the first value is a single reading that depends on where the last episode left the hip, while
@@ -129,7 +138,11 @@ def _phase_speed(
         else None
     )
     return FeatureValue(
-        path_speed(seg.smoothed, start, end, dt), SPEED_UNIT, reason, None, censored
+        path_speed(seg.smoothed, start, end, dt, seg.params.jitter_floor),
+        SPEED_UNIT,
+        reason,
+        None,
+        censored,
     )
 
 
