@@ -109,6 +109,21 @@ def main(argv: list[str] | None = None) -> int:
                 _times(lambda: evaluation(db, 3, st), args.repeats),
             )
         )
+
+        # Each analysis above includes its sensitivity grid; this row times the three
+        # together, the figure issue #12 sets a target for.
+        def all_three() -> None:
+            hbf_selection(db, 1, st)
+            rbf_interpreter(db, 2, st)
+            evaluation(db, 3, st)
+
+        rows.append(
+            _row(
+                "all three analyses with their sensitivity grids (180 + 18 + 18 settings)",
+                _times(all_three, max(1, args.repeats // 2)),
+                "< 10 s",
+            )
+        )
         for fmt_ in ("published", "csv"):
             sizes = []
 

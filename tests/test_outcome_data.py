@@ -231,7 +231,7 @@ def test_every_rating_and_answer_is_exported_once_and_only_its_studys(recorded):
     # Features: every candidate HBF and RBF per episode, with a status.
     feats = _table(recorded.csv_zip, "features.csv")
     assert len(feats) == 16 * 10
-    assert {f["status"] for f in feats} <= {"ok", "bound", "undefined"}
+    assert {f["status"] for f in feats} <= {"ok", "censored", "bound", "undefined"}
     assert all(f["reason"] for f in feats if f["status"] == "undefined")
     # No demographics unless an admin asks.
     with zipfile.ZipFile(io.BytesIO(recorded.csv_zip)) as z:

@@ -15,6 +15,7 @@ carries the settings it used and the episodes or participants it left out, with 
 from __future__ import annotations
 
 import math
+import re
 import threading
 from collections import Counter, defaultdict
 from dataclasses import asdict, dataclass, field, replace
@@ -156,8 +157,7 @@ def status_counts(values: list[Any]) -> dict[str, Any]:
 
 def _reason_kind(reason: str | None) -> str:
     # Reasons name steps ("phase [16, 16)"); the count groups them by what is missing.
-    r = reason or "?"
-    return r.split(" [")[0].split(" (")[0] if "phase [" in r else r
+    return re.sub(r"\[\d+, \d+\)", "[a, b)", reason or "?")
 
 
 PHASE_NAMES = ("reach", "hold", "withdraw", "away")

@@ -312,10 +312,12 @@ TABLES: tuple[Table, ...] = (
             Col(
                 "status",
                 "string",
-                "ok, bound (a lower/upper bound) or undefined",
-                enum=("ok", "bound", "undefined"),
+                "ok; censored (a velocity over the observed part of a phase the recording cuts); "
+                "bound (a lower/upper bound); undefined (the phase is not in the recording)",
+                enum=("ok", "censored", "bound", "undefined"),
             ),
             Col("bound", "string", "lower or upper, for a bound"),
+            Col("censored", "string", "start, end or both: where the phase is cut off"),
             Col("reason", "string", "why undefined, or what the bound is"),
             Col("settings", "string", "JSON: the task parameters that produced it"),
         ),

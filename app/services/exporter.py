@@ -513,15 +513,16 @@ def _feature_rows(info: EpisodeInfo, arrays, features, params, settings_json: st
         try:
             fv = f.compute(arrays, params)
             value, unit, reason, bound = fv.value, fv.unit, fv.reason, fv.bound
+            censored, status = fv.censored, fv.status
         except (KeyError, TypeError, ValueError, IndexError) as e:
             # An array the feature needs was never recorded (e.g. no robot in a demonstration).
             value, unit, reason, bound = None, f.unit, f"cannot be computed: {e}", None
-        status = "undefined" if value is None else ("bound" if bound else "ok")
+            censored, status = None, "undefined"
         out.append(
             {
                 "episode_id": info.id, "participant": info.participant_code,
                 "condition": info.condition, "feature": f.id, "kind": f.kind, "name": f.name,
-                "value": value, "unit": unit, "status": status, "bound": bound,
+                "value": value, "unit": unit, "status": status, "bound": bound, "censored": censored,
                 "reason": reason, "settings": settings_json,
             }
         )  # fmt: skip
