@@ -496,7 +496,8 @@ def test_consent_and_refusals_before_it() -> None:
     refused(plan, facts, Action("rate", episode_id=1), "no rating is due")
     refused(plan, facts, Action("dance"), "unknown action")  # type: ignore[arg-type]
     facts = apply_action(plan, facts, CONSENT)
-    assert facts.status == "planned" and next_step(plan, facts).kind == "instructions"
+    # Consent starts the session (the runner stores started_at then).
+    assert facts.status == "running" and next_step(plan, facts).kind == "instructions"
     second = Action("consent", consent_version="v2")
     assert is_noop(plan, facts, second) and apply_action(plan, facts, second) is facts
     refused(plan, facts, Action("start_recording", trial=(2, 1)), "next trial is trial 1.1")

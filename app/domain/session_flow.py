@@ -47,7 +47,7 @@ has been recorded after it (HBF trials need no rating, so the step moves on at o
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from types import MappingProxyType
 from typing import Any, Literal
@@ -91,6 +91,9 @@ ActionKind = Literal[
     "end_early",
     "continue_after_break",
     "finish",
+    "open_rating",
+    "open_questionnaire",
+    "close_questionnaire",
 ]
 
 _GREET = "Greet the robot as you naturally would."
@@ -431,8 +434,17 @@ class SessionFacts:
     trials: Mapping[TrialKey, TrialFacts] = field(default_factory=dict)
     breaks_taken: frozenset[int] = frozenset()  # section positions whose break is over
     ended_reason: str | None = None
+    # What the participant's tablet shows now: a rating (episode id, item) or the blocks of
+    # the end-of-session questionnaire; at most one of the two.
+    open_rating: tuple[int, str] | None = None
+    open_questionnaire: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "open_questionnaire", tuple(self.open_questionnaire))
+        if self.open_rating is not None:
+            object.__setattr__(
+                self, "open_rating", (int(self.open_rating[0]), str(self.open_rating[1]))
+            )
         if self.status not in SESSION_STATUSES:
             raise ValueError(f"session status must be one of {SESSION_STATUSES}: {self.status!r}")
         trials = {(int(k[0]), int(k[1])): v for k, v in self.trials.items()}
@@ -613,8 +625,9 @@ class Action:
     Fields each kind needs: consent → consent_version; start_recording → trial;
     episode_recorded → trial, episode_id (and incomplete); rate → episode_id;
     redo → episode_id, reason; skip → trial, reason; end_early → reason;
-    continue_after_break → section_position. They name what the sender saw, so a request from
-    a stale page is refused instead of acting on another trial.
+    continue_after_break → section_position; open_rating → episode_id (and item);
+    open_questionnaire → blocks. They name what the sender saw, so a request from a stale page
+    is refused instead of acting on another trial.
     """
 
     kind: ActionKind
@@ -624,6 +637,8 @@ class Action:
     consent_version: str | None = None
     incomplete: bool = False
     section_position: int | None = None
+    item: str = "performance"
+    blocks: tuple[str, ...] | None = None
 
 
 _REQUIRED: dict[str, tuple[str, ...]] = {
@@ -638,6 +653,9 @@ _REQUIRED: dict[str, tuple[str, ...]] = {
     "end_early": ("reason",),
     "continue_after_break": ("section_position",),
     "finish": (),
+    "open_rating": ("episode_id",),
+    "open_questionnaire": ("blocks",),
+    "close_questionnaire": (),
 }
 
 
@@ -660,106 +678,118 @@ def _where(step: Step) -> str:
     return f"trial {t.section_position}.{t.trial_position} ({t.condition})" if t else "no trial"
 
 
-def _check(plan: SessionPlan, facts: SessionFacts, action: Action) -> bool:
-    """Raise FlowError if ``action`` is not allowed; return False if it would change nothing."""
-    kind = action.kind
-    if kind not in _REQUIRED:
-        raise FlowError(f"unknown action {kind!r}")
-    for name in _REQUIRED[kind]:
-        value = getattr(action, name)
-        if value is None or (isinstance(value, str) and not value.strip()):
-            raise FlowError(f"{kind} needs a {name.replace('_', ' ')}")
-    if action.trial is not None:
-        action = replace(action, trial=_key(action.trial))
-    eid = -1 if action.episode_id is None else int(action.episode_id)
-    step = next_step(plan, facts)
-    closed = facts.status in ("completed", "ended_early")
+# One validator per action: each raises FlowError when the action is refused now and returns
+# False when it is allowed but already recorded (a retried request stores nothing).
+Validator = Callable[[SessionPlan, SessionFacts, Action, Step], bool]
 
-    if kind == "consent":
-        if facts.consented:
-            return False
-        if closed:
-            raise FlowError(f"consent cannot be recorded: {_blocked(step)}")
-        return True
-    if kind == "pause":
-        if facts.status == "paused":
-            return False
-        if closed or step.kind == "done":
-            raise FlowError(f"nothing to pause: {_blocked(step)}")
-        return True
-    if kind == "resume":
-        if facts.status != "paused":
-            if closed:
-                raise FlowError(f"nothing to resume: {_blocked(step)}")
-            return False
-        return True
-    if kind == "end_early":
-        if facts.status == "ended_early":
-            return False
-        if facts.status == "completed":
-            raise FlowError("the session is already completed")
-        return True
-    if kind == "finish":
-        if facts.status == "completed":
-            return False
-        if step.kind != "done":
-            raise FlowError(f"the session cannot be finished yet: {_blocked(step)}")
-        return True
 
-    if kind == "episode_recorded":
-        # A report of a recording that happened: kept while paused, since refusing it would
-        # lose data; a resent report of a stored episode changes nothing.
-        owner = facts.episode_ids().get(eid)
-        if owner is not None:
-            if owner != action.trial:
-                raise FlowError(f"episode {action.episode_id} is stored for trial {owner}")
-            return False
-        pending = _pending(plan, facts)
-        if not facts.consented or closed:
-            raise FlowError(f"no recording expected: {_blocked(step)}")
-        if pending.kind not in ("instructions", "record") or pending.trial is None:
-            raise FlowError(f"no recording expected: {_blocked(pending)}")
-        if pending.trial.key != action.trial:
-            raise FlowError(f"recording is for {_where(pending)}, not trial {action.trial}")
-        return True
-    if kind == "rate":
-        owner = facts.episode_ids().get(eid)
-        if owner is not None and action.episode_id in facts.trial(owner).rated:
-            return False
-        if step.kind != "rating":
-            raise FlowError(f"no rating is due now: {_blocked(step)}")
-        if step.episode_id != action.episode_id:
-            raise FlowError(
-                f"episode {action.episode_id} is not the one to rate: rate episode "
-                f"{step.episode_id} of {_where(step)}"
-            )
-        return True
-    if kind == "continue_after_break":
-        if action.section_position in facts.breaks_taken:
-            return False
-        if step.kind != "break":
-            raise FlowError(f"no break is on: {_blocked(step)}")
-        if step.section_position != action.section_position:
-            raise FlowError(
-                f"the break is after section {step.section_position}, not {action.section_position}"
-            )
-        return True
+def _closed(facts: SessionFacts) -> bool:
+    return facts.status in ("completed", "ended_early")
 
-    if kind == "start_recording":
-        if step.kind not in ("instructions", "record"):
-            raise FlowError(f"cannot start recording: {_blocked(step)}")
-        assert step.trial is not None
-        if step.trial.key != action.trial:
-            raise FlowError(f"the next trial is {_where(step)}, not trial {action.trial}")
-        return True
-    if kind == "skip":
-        if step.kind not in ("instructions", "record", "rating"):
-            raise FlowError(f"nothing to skip: {_blocked(step)}")
-        assert step.trial is not None
-        if step.trial.key != action.trial:
-            raise FlowError(f"the current trial is {_where(step)}, not trial {action.trial}")
-        return True
-    # redo
+
+def _v_consent(plan, facts, action, step) -> bool:
+    if facts.consented:
+        return False
+    if _closed(facts):
+        raise FlowError(f"consent cannot be recorded: {_blocked(step)}")
+    return True
+
+
+def _v_pause(plan, facts, action, step) -> bool:
+    if facts.status == "paused":
+        return False
+    if _closed(facts) or step.kind == "done":
+        raise FlowError(f"nothing to pause: {_blocked(step)}")
+    return True
+
+
+def _v_resume(plan, facts, action, step) -> bool:
+    if facts.status != "paused":
+        if _closed(facts):
+            raise FlowError(f"nothing to resume: {_blocked(step)}")
+        return False
+    return True
+
+
+def _v_end_early(plan, facts, action, step) -> bool:
+    if facts.status == "ended_early":
+        return False
+    if facts.status == "completed":
+        raise FlowError("the session is already completed")
+    return True
+
+
+def _v_finish(plan, facts, action, step) -> bool:
+    if facts.status == "completed":
+        return False
+    if step.kind != "done":
+        raise FlowError(f"the session cannot be finished yet: {_blocked(step)}")
+    return True
+
+
+def _v_episode_recorded(plan, facts, action, step) -> bool:
+    # A report of a recording that happened: kept while paused, since refusing it would lose
+    # data; a resent report of a stored episode changes nothing.
+    owner = facts.episode_ids().get(int(action.episode_id))
+    if owner is not None:
+        if owner != action.trial:
+            raise FlowError(f"episode {action.episode_id} is stored for trial {owner}")
+        return False
+    pending = _pending(plan, facts)
+    if not facts.consented or _closed(facts):
+        raise FlowError(f"no recording expected: {_blocked(step)}")
+    if pending.kind not in ("instructions", "record") or pending.trial is None:
+        raise FlowError(f"no recording expected: {_blocked(pending)}")
+    if pending.trial.key != action.trial:
+        raise FlowError(f"recording is for {_where(pending)}, not trial {action.trial}")
+    return True
+
+
+def _v_rate(plan, facts, action, step) -> bool:
+    owner = facts.episode_ids().get(int(action.episode_id))
+    if owner is not None and action.episode_id in facts.trial(owner).rated:
+        return False
+    if step.kind != "rating":
+        raise FlowError(f"no rating is due now: {_blocked(step)}")
+    if step.episode_id != action.episode_id:
+        raise FlowError(
+            f"episode {action.episode_id} is not the one to rate: rate episode "
+            f"{step.episode_id} of {_where(step)}"
+        )
+    return True
+
+
+def _v_continue_after_break(plan, facts, action, step) -> bool:
+    if action.section_position in facts.breaks_taken:
+        return False
+    if step.kind != "break":
+        raise FlowError(f"no break is on: {_blocked(step)}")
+    if step.section_position != action.section_position:
+        raise FlowError(
+            f"the break is after section {step.section_position}, not {action.section_position}"
+        )
+    return True
+
+
+def _v_start_recording(plan, facts, action, step) -> bool:
+    if step.kind not in ("instructions", "record"):
+        raise FlowError(f"cannot start recording: {_blocked(step)}")
+    assert step.trial is not None
+    if step.trial.key != action.trial:
+        raise FlowError(f"the next trial is {_where(step)}, not trial {action.trial}")
+    return True
+
+
+def _v_skip(plan, facts, action, step) -> bool:
+    if step.kind not in ("instructions", "record", "rating"):
+        raise FlowError(f"nothing to skip: {_blocked(step)}")
+    assert step.trial is not None
+    if step.trial.key != action.trial:
+        raise FlowError(f"the current trial is {_where(step)}, not trial {action.trial}")
+    return True
+
+
+def _v_redo(plan, facts, action, step) -> bool:
     if step.kind in ("paused", "consent", "ended"):
         raise FlowError(f"cannot redo: {_blocked(step)}")
     target = redo_target(plan, facts)
@@ -771,6 +801,64 @@ def _check(plan: SessionPlan, facts: SessionFacts, action: Action) -> bool:
             f"trial {target[0].section_position}.{target[0].trial_position} can"
         )
     return True
+
+
+def _v_open_rating(plan, facts, action, step) -> bool:
+    eid = int(action.episode_id)
+    owner = facts.episode_ids().get(eid)
+    if owner is None:
+        raise FlowError(f"episode {eid} does not belong to this session")
+    if facts.open_rating == (eid, action.item):
+        return False
+    if action.item == "performance" and eid in facts.trial(owner).rated:
+        raise FlowError(
+            f"episode {eid} is already rated for {action.item!r}: redo the trial to rate again"
+        )
+    return True
+
+
+def _v_open_questionnaire(plan, facts, action, step) -> bool:
+    if not action.blocks:
+        raise FlowError("open_questionnaire needs the blocks to show")
+    return facts.open_questionnaire != tuple(action.blocks)
+
+
+def _v_close_questionnaire(plan, facts, action, step) -> bool:
+    return bool(facts.open_questionnaire)
+
+
+VALIDATORS: dict[str, Validator] = {
+    "consent": _v_consent,
+    "pause": _v_pause,
+    "resume": _v_resume,
+    "end_early": _v_end_early,
+    "finish": _v_finish,
+    "episode_recorded": _v_episode_recorded,
+    "rate": _v_rate,
+    "continue_after_break": _v_continue_after_break,
+    "start_recording": _v_start_recording,
+    "skip": _v_skip,
+    "redo": _v_redo,
+    "open_rating": _v_open_rating,
+    "open_questionnaire": _v_open_questionnaire,
+    "close_questionnaire": _v_close_questionnaire,
+}
+
+
+def _check(plan: SessionPlan, facts: SessionFacts, action: Action) -> bool:
+    """Raise FlowError if ``action`` is not allowed; return False if it would change nothing."""
+    kind = action.kind
+    if kind not in VALIDATORS:
+        raise FlowError(f"unknown action {kind!r}")
+    for name in _REQUIRED[kind]:
+        value = getattr(action, name)
+        if value is None or (isinstance(value, str) and not value.strip()):
+            raise FlowError(f"{kind} needs a {name.replace('_', ' ')}")
+    if action.trial is not None:
+        action = replace(action, trial=_key(action.trial))
+    if action.episode_id is None:
+        action = replace(action, episode_id=-1)
+    return VALIDATORS[kind](plan, facts, action, next_step(plan, facts))
 
 
 def validate_action(plan: SessionPlan, facts: SessionFacts, action: Action) -> None:
@@ -791,14 +879,17 @@ def _with_trial(facts: SessionFacts, key: TrialKey, **changes: Any) -> SessionFa
 
 
 def apply_action(plan: SessionPlan, facts: SessionFacts, action: Action) -> SessionFacts:
-    """The facts after ``action``: validated, pure; what the web layer stores for it."""
+    """The facts after ``action``: validated, pure. The runner service stores exactly what this
+    returns (app.services.runner), so this is the session's only transition function."""
     if not _check(plan, facts, action):
         return facts
     kind = action.kind
     started = "running" if facts.status == "planned" else facts.status
     episode_id = int(action.episode_id) if action.episode_id is not None else -1
     if kind == "consent":
-        return replace(facts, consented=True, consent_version=action.consent_version)
+        return replace(
+            facts, consented=True, consent_version=action.consent_version, status=started
+        )
     if kind == "start_recording":
         return replace(facts, status=started)
     if kind == "episode_recorded":
@@ -808,27 +899,44 @@ def apply_action(plan: SessionPlan, facts: SessionFacts, action: Action) -> Sess
         return replace(new, status=started)
     if kind == "rate":
         key = facts.episode_ids()[episode_id]
-        return _with_trial(facts, key, rated=facts.trial(key).rated | {episode_id})
+        return close_rating(_with_trial(facts, key, rated=facts.trial(key).rated | {episode_id}),
+                            episode_id)  # fmt: skip
     if kind == "redo":
         key = facts.episode_ids()[episode_id]
         episodes = tuple(
             replace(e, excluded=True) if e.id == episode_id else e
             for e in facts.trial(key).episodes
         )
-        return _with_trial(facts, key, episodes=episodes)
+        return replace(_with_trial(facts, key, episodes=episodes), open_rating=None)
     if kind == "skip":
         key = _key(action.trial)
-        return replace(_with_trial(facts, key, skipped=action.reason), status=started)
+        new = _with_trial(facts, key, skipped=action.reason)
+        return replace(new, status=started, open_rating=None)
     if kind == "pause":
         return replace(facts, status="paused")
     if kind == "resume":
         return replace(facts, status="running")
     if kind == "end_early":
-        return replace(facts, status="ended_early", ended_reason=action.reason)
+        return replace(facts, status="ended_early", ended_reason=action.reason, open_rating=None)
     if kind == "continue_after_break":
         taken = facts.breaks_taken | {int(action.section_position or 0)}
         return replace(facts, breaks_taken=taken)
-    return replace(facts, status="completed")  # finish
+    if kind == "open_rating":
+        # The tablet shows one thing at a time: a rating replaces an open questionnaire.
+        return replace(facts, open_rating=(episode_id, action.item), open_questionnaire=())
+    if kind == "open_questionnaire":
+        return replace(facts, open_questionnaire=tuple(action.blocks or ()), open_rating=None)
+    if kind == "close_questionnaire":
+        return replace(facts, open_questionnaire=())
+    return replace(facts, status="completed", open_rating=None)  # finish
+
+
+def close_rating(facts: SessionFacts, episode_id: int) -> SessionFacts:
+    """The facts once the rating of ``episode_id`` is stored: the tablet locks again if that
+    was the rating it showed."""
+    if facts.open_rating is not None and facts.open_rating[0] == episode_id:
+        return replace(facts, open_rating=None)
+    return facts
 
 
 def apply_actions(

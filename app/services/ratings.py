@@ -129,8 +129,10 @@ def submit_rating(
                 )
                 s.add(r)
                 s.flush()
-                if close_open_rating:
-                    sess.state = {**(sess.state or {}), "open_rating": None}
+                if close_open_rating and episode_id is not None:
+                    from app.services.runner import close_rating_in
+
+                    close_rating_in(s, session_id, episode_id)
                 audit.record(
                     s,
                     actor,

@@ -115,17 +115,25 @@ class Loaded:
     trial_ids: dict[tuple[int, int], int]
 
 
-def _load(s: Session, session_id: int) -> Loaded:
+# Actions an imported session (recorded elsewhere, no plan) may still take: its episodes can
+# be rated and its participant can answer the questionnaire.
+PLANLESS_ACTIONS = ("open_rating", "open_questionnaire", "close_questionnaire", "rate")
+
+
+def _load(s: Session, session_id: int, planless_ok: bool = False) -> Loaded:
     sess = s.get(StudySession, session_id)
     if sess is None:
         raise RunnerError(404, f"session {session_id} not found")
     study = s.get(Study, sess.study_id)
-    if sess.participant_index is None:
-        raise RunnerError(422, "an imported session has no plan: it cannot be run")
     cfg = _config(study)
-    plan = flow.plan_session(
-        study.kind, cfg, sess.participant_index, natural_trials=cfg.natural_trials
-    )
+    if sess.participant_index is None:
+        if not planless_ok:
+            raise RunnerError(422, "an imported session has no plan: it cannot be run")
+        plan = flow.SessionPlan(study.kind, 0, cfg.order_design, cfg.master_seed, 0.0, ())
+    else:
+        plan = flow.plan_session(
+            study.kind, cfg, sess.participant_index, natural_trials=cfg.natural_trials
+        )
     rows = s.execute(
         select(Section.position, Trial.position, Trial.id, Trial.status, Trial.skipped_reason)
         .join(Trial, Trial.section_id == Section.id)
@@ -153,6 +161,7 @@ def _load(s: Session, session_id: int) -> Loaded:
             skipped=(reason or "skipped") if status == "skipped" else None,
         )
     state = sess.state or {}
+    opened = state.get("open_rating")
     facts = flow.SessionFacts(
         consented=sess.consented_at is not None,
         consent_version=sess.consent_version,
@@ -160,6 +169,8 @@ def _load(s: Session, session_id: int) -> Loaded:
         trials=trials,
         breaks_taken=frozenset(state.get("breaks_taken", [])),
         ended_reason=state.get("ended_reason"),
+        open_rating=(opened["episode_id"], opened.get("item", "performance")) if opened else None,
+        open_questionnaire=tuple(state.get("open_questionnaire") or ()),
     )
     return Loaded(study, sess, plan, facts, trial_ids)
 
@@ -202,60 +213,131 @@ def _redo(ld: Loaded) -> dict[str, Any] | None:
 
 
 def act(db: Database, session_id: int, action: flow.Action, actor: str) -> dict[str, Any]:
-    """Validate and apply one action in one transaction."""
+    """Validate and apply one action in one transaction: the domain's transition function
+    gives the new facts, and :func:`_store` writes what changed."""
     with db.write() as s:
-        ld = _load(s, session_id)
-        try:
-            flow.validate_action(ld.plan, ld.facts, action)
-        except flow.FlowError as e:
-            raise RunnerError(409, str(e)) from None
-        if not flow.is_noop(ld.plan, ld.facts, action):
-            _apply(s, ld, action)
-            audit.record(
-                s,
-                actor,
-                f"session_{action.kind}",
-                f"session:{session_id}",
-                {k: v for k, v in vars(action).items() if v not in (None, False)},
-            )
+        apply_in(s, session_id, action, actor)
     return session_view(db, session_id)
 
 
-def _apply(s: Session, ld: Loaded, a: flow.Action) -> None:
-    sess = ld.session
+def apply_in(s: Session, session_id: int, action: flow.Action, actor: str) -> bool:
+    """:func:`act` inside the caller's transaction; True when something was stored."""
+    ld = _load(s, session_id, planless_ok=action.kind in PLANLESS_ACTIONS)
+    try:
+        after = flow.apply_action(ld.plan, ld.facts, action)
+    except flow.FlowError as e:
+        raise RunnerError(409, str(e)) from None
+    if after is ld.facts:
+        return False
+    _store(s, ld, after, action)
+    audit.record(
+        s,
+        actor,
+        f"session_{action.kind}",
+        f"session:{session_id}",
+        {k: v for k, v in vars(action).items() if v not in (None, False)}
+        | ({"item": action.item} if action.kind == "open_rating" else {}),
+    )
+    return True
+
+
+def close_rating_in(s: Session, session_id: int, episode_id: int) -> None:
+    """A rating of ``episode_id`` was stored in this transaction: lock the tablet again if it
+    showed that rating (the domain's close_rating)."""
+    ld = _load(s, session_id, planless_ok=True)
+    after = flow.close_rating(ld.facts, episode_id)
+    if after is not ld.facts:
+        _store(s, ld, after, flow.Action("rate", episode_id=episode_id))
+
+
+def _store(s: Session, ld: Loaded, after: flow.SessionFacts, a: flow.Action) -> None:
+    """Write the difference between the loaded facts and ``after``: the rows and runner state
+    the next load turns back into ``after`` (plus the times, which facts do not hold)."""
+    before, sess = ld.facts, ld.session
     state = dict(sess.state or {})
     now = utcnow()
-    if a.kind == "consent":
-        sess.consent_version, sess.consented_at = a.consent_version, now
-        sess.status, sess.started_at = "running", sess.started_at or now
-    elif a.kind == "redo":
-        ep = s.get(Episode, a.episode_id)
-        ep.excluded, ep.excluded_reason = True, f"redo: {a.reason}"
-        state["open_rating"] = None
-    elif a.kind == "skip":
-        trial = s.get(Trial, ld.trial_ids[tuple(a.trial)])
-        trial.status, trial.skipped_reason = "skipped", a.reason
-        state["open_rating"] = None
-    elif a.kind == "pause":
-        sess.status = "paused"
-        # Each pause as [paused at, resumed at]: the export reports how long a session paused.
-        state["pauses"] = [*state.get("pauses", []), [now.isoformat(), None]]
-    elif a.kind == "resume":
-        sess.status = "running"
-        pauses = [list(p) for p in state.get("pauses", [])]
-        if pauses and pauses[-1][1] is None:
-            pauses[-1][1] = now.isoformat()
-        state["pauses"] = pauses
-    elif a.kind == "end_early":
-        sess.status, sess.ended_at = "ended_early", now
-        state["ended_reason"], state["open_rating"] = a.reason, None
-    elif a.kind == "continue_after_break":
-        state["breaks_taken"] = sorted({*state.get("breaks_taken", []), a.section_position})
-    elif a.kind == "finish":
-        sess.status, sess.ended_at = "completed", now
+    if after.consented and not before.consented:
+        sess.consent_version, sess.consented_at = after.consent_version, now
+    if after.status != before.status:
+        sess.status = after.status
+        if after.status == "running" and sess.started_at is None:
+            sess.started_at = now
+        if after.status == "paused":
+            # Each pause as [paused at, resumed at]: the export reports how long it paused.
+            state["pauses"] = [*state.get("pauses", []), [now.isoformat(), None]]
+        if before.status == "paused":
+            pauses = [list(p) for p in state.get("pauses", [])]
+            if pauses and pauses[-1][1] is None:
+                pauses[-1][1] = now.isoformat()
+            state["pauses"] = pauses
+        if after.status in ("completed", "ended_early"):
+            sess.ended_at = now
+    for key, tf in after.trials.items():
+        was = before.trial(key)
+        if tf.skipped and not was.skipped:
+            trial = s.get(Trial, ld.trial_ids[key])
+            trial.status, trial.skipped_reason = "skipped", tf.skipped
+        excluded_before = {e.id for e in was.episodes if e.excluded}
+        for ep in tf.episodes:
+            if ep.excluded and ep.id not in excluded_before:
+                row = s.get(Episode, ep.id)
+                row.excluded, row.excluded_reason = True, f"redo: {a.reason}"
+    if after.breaks_taken != before.breaks_taken:
+        state["breaks_taken"] = sorted(after.breaks_taken)
+    if after.ended_reason != before.ended_reason:
+        state["ended_reason"] = after.ended_reason
+    if after.open_rating != before.open_rating:
+        state["open_rating"] = (
+            {"episode_id": after.open_rating[0], "item": after.open_rating[1]}
+            if after.open_rating
+            else None
+        )
+    if after.open_questionnaire != before.open_questionnaire:
+        state["open_questionnaire"] = list(after.open_questionnaire) or None
     # start_recording, episode_recorded and rate leave their trace elsewhere (the controller
-    # writes the episode, the tablet the rating); validating them is the runner's part.
+    # writes the episode, the tablet the rating).
     sess.state = state
+
+
+def open_rating(db: Database, session_id: int, episode_id: int, item: str, actor: str) -> None:
+    """Show the rating of ``episode_id`` on the session's tablet (the domain's open_rating)."""
+    with db.write() as s:
+        owner = s.scalar(
+            select(Section.session_id)
+            .join(Trial, Trial.section_id == Section.id)
+            .join(Episode, Episode.trial_id == Trial.id)
+            .where(Episode.id == episode_id)
+        )
+        if owner is None:
+            raise RunnerError(404, f"episode {episode_id} not found")
+        if owner != session_id:
+            raise RunnerError(422, f"episode {episode_id} does not belong to session {session_id}")
+        rated = s.scalar(
+            select(Rating.id).where(
+                Rating.session_id == session_id,
+                Rating.episode_id == episode_id,
+                Rating.item == item,
+            )
+        )
+        if rated is not None:
+            raise RunnerError(
+                409,
+                f"episode {episode_id} is already rated for {item!r}: redo the trial to rate again",
+            )
+        apply_in(s, session_id, flow.Action("open_rating", episode_id=episode_id, item=item), actor)
+
+
+def open_questionnaire(db: Database, session_id: int, actor: str) -> list[str]:
+    """Show the study's end-of-session questionnaire on the tablet."""
+    with db.write() as s:
+        sess = s.get(StudySession, session_id)
+        if sess is None:
+            raise RunnerError(404, f"session {session_id} not found")
+        blocks = _config(s.get(Study, sess.study_id)).questionnaires
+        if not blocks:
+            raise RunnerError(422, "this study has no questionnaire blocks")
+        apply_in(s, session_id, flow.Action("open_questionnaire", blocks=tuple(blocks)), actor)
+    return list(blocks)
 
 
 def recording_request(

@@ -18,8 +18,9 @@ from sqlalchemy import select
 
 from app.domain.questionnaires import get_block
 from app.domain.questionnaires import item as questionnaire_item
+from app.domain.session_flow import Action
+from app.services import runner
 from app.services.ratings import LIKERT_ANCHORS, RatingError, submit_rating
-from app.storage import audit
 from app.storage.models import Rating, StudySession
 from app.web import auth
 from app.web.deps import get_db
@@ -190,16 +191,9 @@ def tablet_answer(request: Request, token: str, body: TabletAnswer):
         raise HTTPException(e.status, e.detail) from None
     wanted = {it.id for b in open_blocks for it in get_block(b).items}
     if wanted and wanted <= set(_answered(db, sid)):
+        # Every item answered: the questionnaire closes and the tablet locks again.
         with db.write() as s:
-            sess = s.get(StudySession, sid)
-            sess.state = {**(sess.state or {}), "open_questionnaire": None}
-            audit.record(
-                s,
-                f"tablet:{token_id}",
-                "questionnaire_done",
-                f"session:{sid}",
-                {"blocks": open_blocks},
-            )
+            runner.apply_in(s, sid, Action("close_questionnaire"), f"tablet:{token_id}")
     return JSONResponse(res.rating, status_code=201 if res.created else 200)
 
 
@@ -236,24 +230,13 @@ def unpair_tablet(request: Request, session_id: int, user=Depends(auth.require_u
 
 @experimenter.post(
     "/api/sessions/{session_id}/open-questionnaire",
-    responses={404: {"model": ErrorOut}, 422: {"model": ErrorOut}},
+    responses={404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 422: {"model": ErrorOut}},
 )
 def open_questionnaire(request: Request, session_id: int, user=Depends(auth.require_user)) -> dict:
-    from app.domain.study import StudyConfig
-    from app.storage.models import Study
-
-    db = get_db(request)
-    with db.write() as s:
-        sess = s.get(StudySession, session_id)
-        if sess is None:
-            raise HTTPException(404, f"session {session_id} not found")
-        blocks = StudyConfig.model_validate(s.get(Study, sess.study_id).config).questionnaires
-        if not blocks:
-            raise HTTPException(422, "this study has no questionnaire blocks")
-        sess.state = {**(sess.state or {}), "open_questionnaire": blocks, "open_rating": None}
-        audit.record(
-            s, user.username, "questionnaire_opened", f"session:{session_id}", {"blocks": blocks}
-        )
+    try:
+        blocks = runner.open_questionnaire(get_db(request), session_id, user.username)
+    except runner.RunnerError as e:
+        raise HTTPException(e.status, e.detail) from None
     return {"open_questionnaire": blocks}
 
 
@@ -264,31 +247,8 @@ def open_questionnaire(request: Request, session_id: int, user=Depends(auth.requ
 def open_rating(
     request: Request, session_id: int, body: OpenRating, user=Depends(auth.require_user)
 ) -> dict:
-    from app.services.ratings import episode_session
-
-    db = get_db(request)
-    owner = episode_session(db, body.episode_id)
-    if owner is None:
-        raise HTTPException(404, f"episode {body.episode_id} not found")
-    if owner != session_id:
-        raise HTTPException(
-            422, f"episode {body.episode_id} does not belong to session {session_id}"
-        )
-    with db.write() as s:
-        rated = s.scalar(
-            select(Rating.id).where(
-                Rating.session_id == session_id,
-                Rating.episode_id == body.episode_id,
-                Rating.item == body.item,
-            )
-        )
-        if rated is not None:
-            raise HTTPException(
-                409,
-                f"episode {body.episode_id} is already rated for {body.item!r}: "
-                "redo the trial to rate again",
-            )
-        sess = s.get(StudySession, session_id)
-        sess.state = {**(sess.state or {}), "open_rating": body.model_dump()}
-        audit.record(s, user.username, "rating_opened", f"session:{session_id}", body.model_dump())
+    try:
+        runner.open_rating(get_db(request), session_id, body.episode_id, body.item, user.username)
+    except runner.RunnerError as e:
+        raise HTTPException(e.status, e.detail) from None
     return {"open_rating": body.model_dump()}
