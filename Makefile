@@ -35,7 +35,7 @@ controller: setup
 	$(PY) -m app controller
 
 test: setup-dev
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n auto
 
 bench: setup-dev
 	$(PY) scripts/bench.py
