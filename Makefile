@@ -34,8 +34,11 @@ run: setup
 controller: setup
 	$(PY) -m app controller
 
+# Every core for the suite; the load and crash harnesses measure timing under a load they make
+# themselves, so they run after it, alone.
 test: setup-dev
-	$(PY) -m pytest -q -n auto
+	$(PY) -m pytest -q -n auto -m "not load and not crash"
+	$(PY) -m pytest -q -m "load or crash"
 
 bench: setup-dev
 	$(PY) scripts/bench.py

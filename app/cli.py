@@ -129,10 +129,11 @@ def cmd_import_export(args: argparse.Namespace) -> int:
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from app.services.published_reader import PublishedDataError
     from app.services.reproduce import reproduce
+    from app.web.report import write_report
 
     data_dir, out = Path(args.data_dir), Path(args.out)
     try:
-        reproduce(data_dir, out, bc=None if args.no_bc else _bc_hook(args))
+        reproduce(data_dir, out, bc=None if args.no_bc else _bc_hook(args), report=write_report)
     except PublishedDataError as e:
         raise UsageError(str(e)) from None
     return 0

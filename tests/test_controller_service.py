@@ -106,9 +106,9 @@ def test_bad_requests(controller, imported_db):
 
 def test_delay_diversion_is_sized_with_the_study_prior(controller, imported_db, published):
     """diversion:RBF-1 takes its prior from the study's normal runs and records what it chose."""
-    from app.controller.kinematics import hand_pose
+    from app.controller.diversion_prior import study_prior
     from app.domain.diversion import phi_prior_steps, reference_phi
-    from app.services.diversion_prior import study_prior
+    from app.domain.robots.pepper import hand_pose
 
     src, trial_id = replay_and_trial(imported_db, "normal:RBF-1")
     t0 = time.monotonic()

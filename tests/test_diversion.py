@@ -27,7 +27,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.controller.kinematics import clamp, hand_pose
 from app.domain.diversion import (
     DiversionParams,
     divert_episode,
@@ -36,6 +35,7 @@ from app.domain.diversion import (
     reference_phi,
 )
 from app.domain.features import compute_features
+from app.domain.robots.pepper import clamp, hand_pose
 from app.domain.segmentation import segment
 from app.domain.tasks.fistbump import STEP_PERIOD, FistBumpParams
 

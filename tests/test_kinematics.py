@@ -13,9 +13,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from app.controller import kinematics as kin
 from app.controller.robot import FakeClock, RobotNotConnected
 from app.controller.sim_pepper import SimulatedPepper
+from app.domain.robots import pepper as kin
 
 # Aldebaran Pepper joint documentation (radians, 4 decimals), the brief's table.
 DOCUMENTED_LIMITS = {

@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
-from app.controller import kinematics as kin
 from app.controller.loop import (
     ControlLoop,
     LoopConfig,
@@ -28,6 +27,7 @@ from app.controller.pose import PoseSample
 from app.controller.recorder import EpisodeRecorder, leftover_incomplete
 from app.controller.robot import FakeClock
 from app.controller.sim_pepper import SimulatedPepper
+from app.domain.robots import pepper as kin
 from app.domain.study import episode_hash
 from app.storage.models import (
     STEP_ARRAYS,

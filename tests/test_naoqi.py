@@ -25,7 +25,6 @@ if __name__ == "__main__":
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from app.controller import kinematics as kin  # noqa: E402
 from app.controller.naoqi_pepper import NaoqiPepper, parse_version, robot_url  # noqa: E402
 from app.controller.robot import (  # noqa: E402
     RobotDisconnected,
@@ -33,8 +32,9 @@ from app.controller.robot import (  # noqa: E402
     RobotNotConnected,
     RobotTimeout,
 )
+from app.domain.robots import pepper as kin  # noqa: E402
 
-# Effector points the stand-in reports, as in NAOqi (kinematics.py docstring).
+# Effector points the stand-in reports, as in NAOqi (app.domain.robots.pepper docstring).
 STAND_IN_POINTS = {"RArm": kin.HAND_POINT_R_GRIPPER, "RHand": kin.HAND_POINT_R_HAND}
 
 

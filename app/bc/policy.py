@@ -40,23 +40,12 @@ from typing import Any
 import numpy as np
 import torch
 
-JOINT_NAMES: tuple[str, ...] = (
-    "RShoulderPitch",
-    "RShoulderRoll",
-    "RElbowYaw",
-    "RElbowRoll",
-    "RWristYaw",
-    "HipRoll",
-)
-# Pepper's joint limits in radians (Aldebaran/SoftBank Pepper joint documentation), in the
-# order of JOINT_NAMES.
-PEPPER_JOINT_LIMITS: tuple[tuple[float, float], ...] = (
-    (-2.0857, 2.0857),
-    (-1.5620, -0.0087),
-    (-2.0857, 2.0857),
-    (0.0087, 1.5620),
-    (-1.8239, 1.8239),
-    (-0.5149, 0.5149),
+from app.domain.robots import pepper
+
+JOINT_NAMES: tuple[str, ...] = pepper.JOINT_NAMES
+# Pepper's joint limits in radians, in the order of JOINT_NAMES: the robot model's own.
+PEPPER_JOINT_LIMITS: tuple[tuple[float, float], ...] = tuple(
+    pepper.JOINT_LIMITS[n] for n in JOINT_NAMES
 )
 FILE_FORMAT = "pofw-bc-policy/1"
 

@@ -40,10 +40,10 @@ from typing import Any
 
 import numpy as np
 
-from app.controller import kinematics as kin
 from app.controller.modes import DiversionMode, Mode
 from app.controller.pose import PoseSample, ReplayPoseSource
 from app.controller.robot import Clock, FakeClock, Robot
+from app.domain.robots import pepper as kin
 
 STAGES = ("capture", "pose", "policy", "send", "total")
 HUMAN_HAND_OFFSET = np.array([0.75, 0.0, 0.9])  # DATA-FORMAT.md §3

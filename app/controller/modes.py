@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from app.controller import kinematics as kin
 from app.domain.diversion import Diversion, DiversionParams, make_diversion
+from app.domain.robots import pepper as kin
 
 _MODE = re.compile(r"^(wizard_of_oz|normal(:RBF-\d+)?|diversion:RBF-\d+|bc:\d+)$")
 

@@ -23,7 +23,7 @@ wz). ``frame`` defaults to FRAME_ROBOT (2): origin on the floor under the robot,
 height, as in the simulator's base_footprint frame. The published recordings used the world
 (odometry) frame (FRAME_WORLD = 1; DATA-FORMAT.md §3). ``hand_name`` defaults to "RArm", the
 arm's effector "inside the hand"; the published hand track fits a point 25 mm along the
-forearm from the wrist instead (see kinematics.py), about 45 mm nearer the wrist, so
+forearm from the wrist instead (see app/domain/robots/pepper.py), about 45 mm nearer the wrist, so
 comparisons with the published data should use the same point on both sides.
 """
 
@@ -37,7 +37,6 @@ from typing import Any
 
 import numpy as np
 
-from app.controller import kinematics as kin
 from app.controller.robot import (
     Robot,
     RobotDisconnected,
@@ -47,6 +46,7 @@ from app.controller.robot import (
     RobotTimeout,
     check_action,
 )
+from app.domain.robots import pepper as kin
 
 FRAME_TORSO, FRAME_WORLD, FRAME_ROBOT = 0, 1, 2
 DEFAULT_PORT = 9559

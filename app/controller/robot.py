@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from app.controller.kinematics import JOINT_NAMES, N_JOINTS, clamp
+from app.domain.robots.pepper import JOINT_NAMES, N_JOINTS, clamp
 
 
 class RobotError(RuntimeError):

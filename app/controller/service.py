@@ -11,7 +11,7 @@ API:
   ``replay_episode_id`` replays that stored episode's poses (pose source ``replay``) and, with the
   simulated robot, moves the simulated performer along its recorded joints. ``r_div`` defaults to
   the study's configured value. ``phi_prior_steps`` (RBF-1/RBF-6 diversions) defaults to the prior
-  from the study's earlier normal-mode episodes (``app.services.diversion_prior``); the value used
+  from the study's earlier normal-mode episodes (``app.controller.diversion_prior``); the value used
   is in the episode's mode info and in ``/state``'s ``last_episode``.
 * ``POST /stop`` ends the running episode early (kept, incomplete, flagged "stopped").
 * ``POST /estop`` / ``POST /estop/release``: the emergency stop (see ``loop``).
@@ -48,6 +48,7 @@ from fastapi.responses import HTMLResponse, StreamingResponse
 from pydantic import BaseModel, Field
 
 from app.controller import browser_camera
+from app.controller.diversion_prior import WAITING_RBFS, study_prior
 from app.controller.loop import (
     ControlLoop,
     LoopConfig,
@@ -62,7 +63,6 @@ from app.controller.modes import make_mode, validate_mode
 from app.controller.recorder import EpisodeRecorder, json_safe, leftover_incomplete
 from app.controller.robot import Clock, MonotonicClock, Robot
 from app.domain.diversion import DiversionParams
-from app.services.diversion_prior import WAITING_RBFS, study_prior
 from app.storage.db import Database
 from app.storage.models import Study
 from app.storage.repo import episode_arrays
@@ -126,7 +126,7 @@ class Controller:
         self._lock = threading.Lock()
         self.last_error: str | None = None
         self.last_episode: dict[str, Any] | None = None
-        # Each recorded normal episode's prior entry, computed once (app.services.diversion_prior).
+        # Each recorded normal episode's prior entry, computed once (app.controller.diversion_prior).
         self._reference_cache: dict = {}
         self._health: tuple[float, dict[str, Any]] | None = None
         self.loop.go_home()
@@ -224,7 +224,7 @@ class Controller:
         return pose, performer
 
     def _load_policy(self, model_id: int):
-        from app.services.bc_jobs import load_model
+        from app.bc.store import load_model
 
         return load_model(self.db, model_id)
 

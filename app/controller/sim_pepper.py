@@ -28,7 +28,6 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from app.controller import kinematics as kin
 from app.controller.robot import (
     Clock,
     MonotonicClock,
@@ -37,6 +36,7 @@ from app.controller.robot import (
     RobotObservation,
     check_action,
 )
+from app.domain.robots import pepper as kin
 
 
 class SimulatedPepper(Robot):

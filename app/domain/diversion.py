@@ -27,7 +27,7 @@ same definition as the RBF itself.
   been seen, φ_nor does not exist yet. The puppet then holds for round(r · prior) steps, the prior
   being the expected |φ_nor| in exactly that state: the median |φ_nor| of the study's earlier
   normal-mode episodes in which the transform would have waited (:func:`phi_prior_steps`,
-  computed by ``app.services.diversion_prior`` from the recorded streams). If the human's event
+  computed by ``app.controller.diversion_prior`` from the recorded streams). If the human's event
   appears during the hold, the episode's own φ̂ sizes it instead (a longer hold only, never a
   shorter one: an overshoot is reported in ``info()``). Without a prior (a study's first episodes)
   the hold ends after ``max_pending_steps``, a safety bound, not a size.

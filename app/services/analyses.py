@@ -534,8 +534,8 @@ def within_run_check(episodes: list[LoadedEpisode], task, params) -> dict[str, A
     so the ratio |φ_nor − φ_div| / |φ_nor| isolates the transform (and the puppet's tracking)
     from everything else that differs between two runs. Imported runs have no performer stream.
     """
-    from app.controller.kinematics import clamp, hand_pose
     from app.domain.diversion import robot_stream_arrays
+    from app.domain.robots.pepper import clamp, hand_pose
 
     rows: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for e in episodes:

@@ -9,7 +9,6 @@ epochs, and on success stores one file + one ``bc_model`` row per trained (datas
 
 from __future__ import annotations
 
-import hashlib
 import os
 import subprocess
 import sys
@@ -22,6 +21,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy import select
 
+from app.bc import store
 from app.config import ROOT, get_settings
 from app.domain import stats
 from app.domain.tasks import get_task
@@ -131,8 +131,8 @@ def models_dir(data_dir: Path | str | None = None) -> Path:
     return d
 
 
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
+_sha256 = store.file_sha256
+model_path = store.model_path
 
 
 def train_and_store(
@@ -221,24 +221,11 @@ def _train_pairs(train_policies, bc_sets, seeds, config, progress, should_stop):
     return out
 
 
-def model_path(row: BCModel) -> Path:
-    return Path(row.path)
-
-
 def load_model(db: Database, model_id: int):
-    from app.bc.policy import load_policy
-
-    with db.read() as s:
-        row = s.get(BCModel, model_id)
-        if row is None:
-            raise BCError(f"model {model_id} not found")
-        path = model_path(row)
-        digest = row.file_sha256
-    if not path.is_file():
-        raise BCError(f"model {model_id}: file {path} missing")
-    if _sha256(path) != digest:
-        raise BCError(f"model {model_id}: file {path} does not match its sha256")
-    return load_policy(path)
+    try:
+        return store.load_model(db, model_id)
+    except store.ModelError as e:
+        raise BCError(str(e)) from None
 
 
 def wizard_of_oz_episodes(

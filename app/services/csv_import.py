@@ -29,6 +29,7 @@ from sqlalchemy import insert, select
 
 from app.domain.study import episode_hash
 from app.services import export_schema as xs
+from app.services.exporter import COLUMN_NAMES
 from app.storage import audit
 from app.storage.db import Database
 from app.storage.models import (
@@ -44,20 +45,8 @@ from app.storage.models import (
     Trial,
 )
 
-_ARRAY_COLUMNS = {
-    "observation": ["wrist_x", "wrist_y", "wrist_z", "elbow_x", "elbow_y", "elbow_z"],
-    "human_hand": ["human_hand_x", "human_hand_y", "human_hand_z"],
-    "joints": [
-        "RShoulderPitch",
-        "RShoulderRoll",
-        "RElbowYaw",
-        "RElbowRoll",
-        "RWristYaw",
-        "HipRoll",
-    ],
-    "robot_hand": ["robot_hand_x", "robot_hand_y", "robot_hand_z"],
-    "robot_ori": ["robot_hand_wx", "robot_hand_wy", "robot_hand_wz"],
-}
+# The export's column names per step array (app.services.exporter.COLUMN_NAMES).
+_ARRAY_COLUMNS = {k: list(v) for k, v in COLUMN_NAMES.items()}
 for _f in ("command", "performer_joints"):
     _ARRAY_COLUMNS[_f] = [f"{_f}_{j}" for j in _ARRAY_COLUMNS["joints"]]
 

@@ -13,6 +13,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from app.domain.robots import pepper
+
 
 @dataclass(frozen=True)
 class Col:
@@ -76,7 +78,7 @@ CRID = Col(
 )
 P_EXCL = Col("participant_excluded", "boolean", "the participant is excluded from the analyses")
 
-_JOINTS = ("RShoulderPitch", "RShoulderRoll", "RElbowYaw", "RElbowRoll", "RWristYaw", "HipRoll")
+_JOINTS = pepper.JOINT_NAMES
 
 
 def _step_columns() -> tuple[Col, ...]:

@@ -22,6 +22,7 @@ import numpy as np
 from sqlalchemy import func, select
 
 from app.domain import published as fmt
+from app.domain.robots import pepper
 from app.services import export_schema as xs
 from app.services import outcomes
 from app.storage import audit
@@ -49,14 +50,7 @@ _EXPERIMENT = {
 COLUMN_NAMES = {
     "observation": ["wrist_x", "wrist_y", "wrist_z", "elbow_x", "elbow_y", "elbow_z"],
     "human_hand": ["human_hand_x", "human_hand_y", "human_hand_z"],
-    "joints": [
-        "RShoulderPitch",
-        "RShoulderRoll",
-        "RElbowYaw",
-        "RElbowRoll",
-        "RWristYaw",
-        "HipRoll",
-    ],
+    "joints": list(pepper.JOINT_NAMES),
     "robot_hand": ["robot_hand_x", "robot_hand_y", "robot_hand_z"],
     "robot_ori": ["robot_hand_wx", "robot_hand_wy", "robot_hand_wz"],
 }

@@ -52,7 +52,10 @@ def reproduce(
     settings: AnalysisSettings | None = None,
     bc: BcHook | None = None,
     log: Callable[[str], None] = print,
+    report: Callable[..., None] | None = None,
 ) -> dict[str, Any]:
+    """Import, analyse, write ``results.json``; ``report`` (the web layer's
+    ``app.web.report.write_report``, passed in by the CLI) writes ``report.html`` beside it."""
     settings = settings or AnalysisSettings()
     out_dir.mkdir(parents=True, exist_ok=True)
     db_path = out_dir / "reproduce.db"
@@ -164,19 +167,20 @@ def reproduce(
         }
         results["seconds"] = round(time.perf_counter() - started, 2)
         (out_dir / "results.json").write_text(json.dumps(results, indent=2, allow_nan=False))
-        _write_report(
-            out_dir,
-            data_dir,
-            summary.lines(),
-            hbf,
-            rbf,
-            ev,
-            ev_clean,
-            flags,
-            bc_results,
-            results["kinematics"],
-        )
-        log(f"wrote {out_dir / 'report.html'} and {out_dir / 'results.json'}")
+        if report is not None:
+            report(
+                out_dir,
+                data_dir,
+                summary.lines(),
+                hbf,
+                rbf,
+                ev,
+                ev_clean,
+                flags,
+                bc_results,
+                results["kinematics"],
+            )
+        log(f"wrote {out_dir / 'results.json'}" + (" and report.html" if report else ""))
         return results
     finally:
         db.dispose()
@@ -184,7 +188,7 @@ def reproduce(
 
 def _kinematics(data) -> dict[str, Any]:
     """The simulator's forward kinematics against the recorded robot hand (DATA-FORMAT.md §3)."""
-    from app.controller.kinematics import fk_check
+    from app.domain.robots.pepper import fk_check
 
     return {
         "all_episodes": fk_check(data),
@@ -193,30 +197,3 @@ def _kinematics(data) -> dict[str, Any]:
             "displacements after the heading correction), metres; orientation in radians"
         ),
     }
-
-
-def _write_report(
-    out_dir, data_dir, summary_lines, hbf, rbf, ev, ev_clean, flags, bc, kinematics
-) -> None:
-    from app.web.pages import templates
-    from app.web.results import charts_for
-
-    tpl = templates.env.get_template("report.html")
-    html = tpl.render(
-        css=(ROOT / "static" / "style.css").read_text(),
-        data_dir=str(data_dir),
-        summary=[line for line in summary_lines if not line.startswith("warning")],
-        generated=datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
-        version=code_version(),
-        sections=[
-            ("hbf", hbf, charts_for(hbf)),
-            ("rbf", rbf, charts_for(rbf)),
-            ("eval", ev, charts_for(ev)),
-        ],
-        policies=("wizard_of_oz", "natural_bc", "guided_bc"),
-        sensitivity={"flags": list(flags), "rbf": ev_clean["rbf"], "all": ev["rbf"]},
-        bc=bc,
-        kinematics=kinematics,
-        query="",
-    )
-    (out_dir / "report.html").write_text(html)

@@ -11,6 +11,7 @@ from markupsafe import Markup
 from sqlalchemy.orm import Session
 
 from app.config import ROOT
+from app.domain.tasks import get_task
 from app.services.analyses import episode_segmentation
 from app.services.outcomes import outcomes_summary
 from app.storage import repo
@@ -143,14 +144,7 @@ def episode_page(
         )
     j = a["joints"]
     if j is not None:
-        names = [
-            "RShoulderPitch",
-            "RShoulderRoll",
-            "RElbowYaw",
-            "RElbowRoll",
-            "RWristYaw",
-            "HipRoll",
-        ]
+        names = get_task(study.task if study else "fistbump").joint_names
         charts.append(
             line_chart(
                 [(n, j[:, i].tolist()) for i, n in enumerate(names[: j.shape[1]])],

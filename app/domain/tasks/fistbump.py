@@ -48,6 +48,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from app.domain.robots import pepper
 from app.domain.segmentation import (
     HUMAN_HAND_PARAMS,
     NEVER_WITHDRAWS,
@@ -392,13 +393,10 @@ RBFS = (
     ),
 )  # fmt: skip
 
-JOINTS = (
-    JointSpec("RShoulderPitch", -2.08567, 2.08567, 7.33998),
-    JointSpec("RShoulderRoll", -1.56207, -0.00872665, 9.22756),
-    JointSpec("RElbowYaw", -2.08567, 2.08567, 7.33998),
-    JointSpec("RElbowRoll", 0.00872665, 1.56207, 9.22756),
-    JointSpec("RWristYaw", -1.82387, 1.82387, 17.3835),
-    JointSpec("HipRoll", -0.514872, 0.514872, 2.27032),
+# Pepper's right arm and hip, from the one robot model (limits and speeds of its URDF).
+JOINTS = tuple(
+    JointSpec(n, pepper.JOINT_LIMITS[n][0], pepper.JOINT_LIMITS[n][1], pepper.MAX_SPEED[n])
+    for n in pepper.JOINT_NAMES
 )
 
 FISTBUMP = Task(

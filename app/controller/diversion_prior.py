@@ -12,8 +12,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from app.controller.kinematics import hand_pose
 from app.domain.diversion import DiversionParams, phi_prior_steps, reference_phi
+from app.domain.robots.pepper import hand_pose
 from app.storage.db import Database
 from app.storage.repo import list_episodes, load_step_arrays
 

@@ -1,0 +1,35 @@
+"""The reproduction's report.html: the results pages' own templates and charts, as one file."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+
+from app.config import ROOT
+from app.services.reproduce import code_version
+
+
+def write_report(
+    out_dir, data_dir, summary_lines, hbf, rbf, ev, ev_clean, flags, bc, kinematics
+) -> None:
+    from app.web.pages import templates
+    from app.web.results import charts_for
+
+    tpl = templates.env.get_template("report.html")
+    html = tpl.render(
+        css=(ROOT / "static" / "style.css").read_text(),
+        data_dir=str(data_dir),
+        summary=[line for line in summary_lines if not line.startswith("warning")],
+        generated=datetime.now(UTC).strftime("%Y-%m-%d %H:%M UTC"),
+        version=code_version(),
+        sections=[
+            ("hbf", hbf, charts_for(hbf)),
+            ("rbf", rbf, charts_for(rbf)),
+            ("eval", ev, charts_for(ev)),
+        ],
+        policies=("wizard_of_oz", "natural_bc", "guided_bc"),
+        sensitivity={"flags": list(flags), "rbf": ev_clean["rbf"], "all": ev["rbf"]},
+        bc=bc,
+        kinematics=kinematics,
+        query="",
+    )
+    (out_dir / "report.html").write_text(html)
