@@ -53,10 +53,9 @@ def test_no_package_cycle():
                 graph.setdefault(pkg, set()).add(target)
 
     def reaches(a: str, b: str, seen: set[str]) -> bool:
-        for n in graph.get(a, ()):
-            if n == b or (n not in seen and reaches(n, b, seen | {n})):
-                return True
-        return False
+        return any(
+            n == b or (n not in seen and reaches(n, b, seen | {n})) for n in graph.get(a, ())
+        )
 
     cycles = [p for p in graph if p in ALLOWED and reaches(p, p, {p})]
     assert cycles == [], {p: graph[p] for p in cycles}
