@@ -310,6 +310,9 @@ COMMANDS: dict[str, tuple[Callable[[argparse.Namespace], int], str]] = {}
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m app", description=__doc__)
+    p.add_argument(
+        "--log-level", default=None, help="debug | info | warning | error (default APP_LOG_LEVEL)"
+    )
     sub = p.add_subparsers(dest="command", required=True)
 
     sp = sub.add_parser("serve", help="serve the web app")
@@ -417,6 +420,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        from app.logs import LEVELS, configure
+
+        level = (args.log_level or get_settings().log_level).lower()
+        if level not in LEVELS:
+            raise UsageError(f"log level must be one of {', '.join(LEVELS)}, not {level!r}")
+        configure(level)
         return args.func(args)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -38,6 +38,7 @@ class Settings(BaseSettings):
     controller_url: str = Field(
         "http://127.0.0.1:8001", description="the controller process the session runner drives"
     )
+    log_level: str = Field("info", description="debug | info | warning | error")
 
     @model_validator(mode="after")
     def _refuse_dev_defaults(self) -> Settings:

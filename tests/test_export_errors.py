@@ -117,3 +117,19 @@ def test_estop_release_and_stop_through_the_web_app_are_audited(imported_db, cli
         ("test-experimenter", "estop_release"),
         ("test-experimenter", "stop"),
     ]
+
+
+def test_commands_log_one_line_per_event(imported_db, monkeypatch, capsys, caplog, tmp_path):
+    import logging
+
+    monkeypatch.setenv("APP_DATA_DIR", str(tmp_path / "var"))
+    rc, _, err = _cli(monkeypatch, capsys, imported_db.url, "--log-level", "loud", "verify")
+    assert rc == 2 and err.startswith("error: log level must be one of") and err.count("\n") == 1
+    with caplog.at_level(logging.INFO, logger="app"):
+        rc, _, _ = _cli(
+            monkeypatch, capsys, imported_db.url, "export", "3", "--format", "csv",
+            "--out", str(tmp_path / "e.zip"),
+        )  # fmt: skip
+    assert rc == 0
+    lines = [r.getMessage() for r in caplog.records if r.name == "app.services.exporter"]
+    assert lines and lines[0].startswith("export of study 3 (csv) by cli:")

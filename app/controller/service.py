@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import logging
 import threading
 import traceback
 from pathlib import Path
@@ -69,6 +70,9 @@ from app.storage.repo import episode_arrays
 
 ROOT = Path(__file__).resolve().parents[2]
 HEALTH_PERIOD_S = 5.0
+
+
+log = logging.getLogger(__name__)
 
 
 class EpisodeRequest(BaseModel):
@@ -238,6 +242,12 @@ class Controller:
                 recorder.abort("stopped", info)
             else:
                 recorder.complete(info)
+            log.info(
+                "episode %s: %s after %d steps (late %d, no pose %d)", episode_id,
+                "estopped" if result.estopped
+                else ("stopped" if result.steps < self.loop.config.steps else "complete"),
+                result.steps, result.late_steps, result.no_pose_steps,
+            )  # fmt: skip
             self.last_episode = {
                 "episode_id": episode_id, "steps": result.steps, "late_steps": result.late_steps,
                 "estopped": result.estopped, "watchdog_steps": result.watchdog_steps,
@@ -246,10 +256,12 @@ class Controller:
             }  # fmt: skip
         except Exception:
             self.last_error = traceback.format_exc(limit=5)
+            log.exception("episode %s: the loop failed; kept incomplete", episode_id)
             try:
                 recorder.abort("error")
             except Exception:
                 self.last_error += "\n(abort failed too)"
+                log.exception("episode %s: marking it incomplete failed too", episode_id)
         finally:
             if not self.loop.estopped:
                 self.loop.go_home()
@@ -258,6 +270,7 @@ class Controller:
         self.loop.request_stop()
 
     def estop(self) -> None:
+        log.warning("e-stop")
         self.loop.estop()
         if not self.running:
             # No loop step will come: halt from here (the loop thread is not using the robot).
@@ -403,7 +416,11 @@ def main(argv: list[str] | None = None) -> int:
         "--browser-period", type=float, default=browser_camera.DEFAULT_PERIOD_S,
         help="--pose browser: seconds between the frames the camera page sends",
     )  # fmt: skip
+    p.add_argument("--log-level", default=None, help="debug | info | warning | error")
     args = p.parse_args(argv)
+    from app.logs import configure
+
+    configure(args.log_level or get_settings().log_level)
     if args.pose == "video" and not args.video:
         p.error("--pose video needs --video PATH")
     db = Database(get_settings().database_url)

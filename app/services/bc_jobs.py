@@ -9,6 +9,7 @@ epochs, and on success stores one file + one ``bc_model`` row per trained (datas
 
 from __future__ import annotations
 
+import logging
 import os
 import subprocess
 import sys
@@ -29,6 +30,8 @@ from app.services.analyses import AnalysisSettings, LoadedEpisode, hbf_selection
 from app.storage import audit
 from app.storage.db import Database
 from app.storage.models import BCModel, Job, Study, utcnow
+
+log = logging.getLogger(__name__)
 
 DATASETS = ("natural", "guided")
 
@@ -457,6 +460,8 @@ def run_job(
         error = None
     except Exception as e:  # noqa: BLE001 - any failure is recorded on the job row
         status, result, error = "failed", None, f"{type(e).__name__}: {e}"
+        log.exception("job %s failed", job_id)
+    log.info("job %s: %s %s", job_id, status, result or error or "")
     with db.write() as s:
         j = s.get(Job, job_id)
         j.status, j.result, j.error, j.finished_at = status, result, error, utcnow()

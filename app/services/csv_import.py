@@ -18,6 +18,7 @@ import csv
 import hashlib
 import io
 import json
+import logging
 import zipfile
 from collections import defaultdict
 from dataclasses import dataclass
@@ -46,6 +47,9 @@ from app.storage.models import (
 )
 
 # The export's column names per step array (app.services.exporter.COLUMN_NAMES).
+
+log = logging.getLogger(__name__)
+
 _ARRAY_COLUMNS = {k: list(v) for k, v in COLUMN_NAMES.items()}
 for _f in ("command", "performer_joints"):
     _ARRAY_COLUMNS[_f] = [f"{_f}_{j}" for j in _ARRAY_COLUMNS["joints"]]
@@ -273,6 +277,7 @@ def import_csv_export(db: Database, path: Path | str, actor: str = "cli") -> Csv
             {"file": path.name, "from_study": manifest["study"]["id"],
              "from_head": manifest.get("audit", {}).get("head_hash")},
         )  # fmt: skip
+        log.info("csv export %s imported as study %s by %s", path.name, st.id, actor)
         return CsvImportSummary(
             st.id, len(sessions), len(episodes), n_steps, n_ratings,
             len(tables["questionnaires"]),

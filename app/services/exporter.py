@@ -11,6 +11,7 @@ import csv
 import hashlib
 import io
 import json
+import logging
 import zipfile
 from collections import defaultdict
 from collections.abc import Iterator
@@ -37,6 +38,8 @@ from app.storage.models import (
     Trial,
 )
 from app.storage.repo import EpisodeInfo, iter_study_episodes, list_episodes, load_step_arrays
+
+log = logging.getLogger(__name__)
 
 FORMATS = ("published", "csv")
 # Published folder names per condition of an HBF or evaluation study.
@@ -181,6 +184,10 @@ def export_study(
             f"study:{study_id}",
             {"format": format, "demographics": opts.include_demographics},
         )
+    log.info(
+        "export of study %s (%s) by %s, demographics %s", study_id, format, opts.actor,
+        "included" if opts.include_demographics else "left out",
+    )  # fmt: skip
     with db.read() as s:
         head = audit.head(s)
         chain = audit.chain_id(s)

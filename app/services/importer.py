@@ -7,6 +7,7 @@ the published orders decide the section positions. Re-importing finds each study
 
 from __future__ import annotations
 
+import logging
 import secrets
 from collections import Counter
 from dataclasses import dataclass, field
@@ -21,6 +22,8 @@ from app.services.published_reader import PublishedDataset, PublishedEpisode, re
 from app.storage import audit
 from app.storage.db import Database
 from app.storage.models import Episode, Participant, Section, Step, Study, StudySession, Trial
+
+log = logging.getLogger(__name__)
 
 STUDIES = {
     fmt.HUMAN_FEATURE: ("Fist-bump HBF collection (published)", "hbf_collection"),
@@ -98,6 +101,10 @@ def import_dataset(db: Database, data: PublishedDataset, actor: str = "cli") -> 
                     summary.created[(kind, ep.condition.split(":")[0])] += 1
                 else:
                     summary.unchanged += 1
+        log.info(
+            "import of the published data by %s: %d episodes created, %d unchanged",
+            actor, sum(summary.created.values()), summary.unchanged,
+        )  # fmt: skip
         audit.record(
             s,
             actor,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import secrets
 from urllib.parse import urlsplit
 
@@ -13,6 +14,9 @@ from app.web import auth
 from app.web.pages import templates
 
 router = APIRouter(include_in_schema=False)
+
+log = logging.getLogger(__name__)
+
 LOGIN_CSRF = "login_csrf"
 
 
@@ -59,6 +63,11 @@ def login(
         limiter.failed(key)
         with db.write() as s:
             audit.record(s, username[:80] or "?", "login_failed", None)
+        log.warning(
+            "login failed for %r from %s",
+            username[:80],
+            request.client.host if request.client else "?",
+        )
         token = secrets.token_urlsafe(16)
         resp = templates.TemplateResponse(
             request,
@@ -75,6 +84,7 @@ def login(
     resp.delete_cookie(LOGIN_CSRF)
     with db.write() as s:
         audit.record(s, user.username, "login", f"user:{user.id}")
+    log.info("login: %s (user %s)", user.username, user.id)
     return resp
 
 
