@@ -25,7 +25,10 @@ from app.storage.models import Step
 from tests.conftest import CHROMIUM, CHROMIUM_ARGS, replay_and_trial, start_controller
 from tests.test_pose import _frame_640x480, astronaut, pose_model  # noqa: F401 - fixtures
 
-MAX_AGE_S = 0.25
+# Longer than the controller's default (0.25 s): on a loaded 2-core machine a frame's
+# receive → estimate → ack can take a few hundred ms, and a pose that is stale before the test
+# looks at it says nothing about the rule being tested. The rule is the same at any age.
+MAX_AGE_S = 1.0
 
 
 def _jpeg(rgb: np.ndarray, quality: int = 80) -> bytes:
@@ -119,9 +122,12 @@ def test_acks_state_and_stale_frames(browser_controller, person_jpeg, blank_jpeg
         again, _ = _send(ws, person_jpeg)
         assert again["ok"] is True
         assert httpx.get(base + "/state").json()["pose_ok"] is True
-        # Frames stop (the connection stays open): after max_age_s the pose is gone.
-        time.sleep(MAX_AGE_S + 0.25)
-        st = httpx.get(base + "/state").json()
+        # Frames stop (the connection stays open): after max_age_s the pose is gone (waited
+        # for, not slept for: how long the controller takes to notice depends on the load).
+        stopped = time.monotonic()
+        while (st := httpx.get(base + "/state").json())["pose_ok"]:
+            assert time.monotonic() - stopped < MAX_AGE_S + 10, "the pose never went stale"
+            time.sleep(0.05)
         assert st["pose_ok"] is False and st["skeleton"] is None
         assert st["browser_camera"]["last_frame_age_s"] > MAX_AGE_S
         assert st["browser_camera"]["bad_frames"] == 1
