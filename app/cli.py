@@ -15,6 +15,7 @@ from pathlib import Path
 from pydantic import ValidationError
 
 from app.config import get_settings
+from app.services.errors import ServiceError
 
 
 class UsageError(Exception):
@@ -429,6 +430,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return args.func(args)
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except ServiceError as e:
+        print(f"error: {str(e).splitlines()[0]}", file=sys.stderr)
         return 2
     except ValidationError as e:
         # Bad settings (APP_* variables): one line, not a traceback.

@@ -26,6 +26,7 @@ from app.domain import published as fmt
 from app.domain.robots import pepper
 from app.services import export_schema as xs
 from app.services import outcomes
+from app.services.errors import Invalid, NotFound
 from app.storage import audit
 from app.storage.db import Database
 from app.storage.models import (
@@ -69,10 +70,8 @@ PUBLISHED_ANSWER_COLUMNS = [
 ]  # fmt: skip
 
 
-class ExportError(ValueError):
-    def __init__(self, detail: str, status: int = 422) -> None:
-        super().__init__(detail)
-        self.status = status
+class ExportError(Invalid):
+    pass
 
 
 class _Sink(io.RawIOBase):
@@ -152,7 +151,7 @@ def export_study(
     with db.read() as s:
         study = s.get(Study, study_id)
         if study is None:
-            raise ExportError(f"study {study_id} not found", status=404)
+            raise NotFound(f"study {study_id} not found")
         n_sessions = s.scalar(
             select(func.count(StudySession.id)).where(StudySession.study_id == study_id)
         )

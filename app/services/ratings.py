@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 
+from app.services.errors import Conflict, Invalid, NotFound, ServiceError
 from app.storage import audit
 from app.storage.db import Database
 from app.storage.models import Episode, Rating, Section, StudySession, Trial
@@ -14,11 +15,7 @@ from app.storage.models import Episode, Rating, Section, StudySession, Trial
 LIKERT_ANCHORS = {1: "very poor", 2: "poor", 3: "fair", 4: "good", 5: "excellent"}
 
 
-class RatingError(ValueError):
-    def __init__(self, status: int, detail: str) -> None:
-        super().__init__(detail)
-        self.status = status
-        self.detail = detail
+RatingError = ServiceError
 
 
 @dataclass
@@ -68,7 +65,7 @@ def submit_rating(
     """
     lo, hi = scale
     if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
-        raise RatingError(422, f"value: must be an integer from {lo} to {hi}, got {value!r}")
+        raise Invalid(f"value: must be an integer from {lo} to {hi}, got {value!r}")
     for attempt in range(2):
         try:
             with db.write() as s:
@@ -78,19 +75,16 @@ def submit_rating(
                 if existing is not None:
                     same = (existing.session_id, existing.episode_id, existing.item, existing.value)
                     if same != (session_id, episode_id, item, value):
-                        raise RatingError(
-                            409,
+                        raise Conflict(
                             f"client_request_id {client_request_id!r} was already used for a "
                             "different answer",
                         )
                     return RatingResult(_out(existing), created=False)
                 if only_existing:
-                    raise RatingError(
-                        409, "no rating is open for this episode: wait for the experimenter"
-                    )
+                    raise Conflict("no rating is open for this episode: wait for the experimenter")
                 sess = s.get(StudySession, session_id)
                 if sess is None:
-                    raise RatingError(404, f"session {session_id} not found")
+                    raise NotFound(f"session {session_id} not found")
                 if episode_id is not None:
                     owner = s.scalar(
                         select(Section.session_id)
@@ -99,10 +93,10 @@ def submit_rating(
                         .where(Episode.id == episode_id)
                     )
                     if owner is None:
-                        raise RatingError(404, f"episode {episode_id} not found")
+                        raise NotFound(f"episode {episode_id} not found")
                     if owner != session_id:
-                        raise RatingError(
-                            422, f"episode {episode_id} does not belong to session {session_id}"
+                        raise Invalid(
+                            f"episode {episode_id} does not belong to session {session_id}"
                         )
                 earlier = s.scalar(
                     select(Rating.id).where(
@@ -115,7 +109,7 @@ def submit_rating(
                 )
                 if earlier is not None:
                     what = f"episode {episode_id}" if episode_id is not None else "this session"
-                    raise RatingError(409, f"{what} already has an answer for {item!r}")
+                    raise Conflict(f"{what} already has an answer for {item!r}")
                 r = Rating(
                     session_id=session_id,
                     episode_id=episode_id,

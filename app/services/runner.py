@@ -17,6 +17,7 @@ from sqlalchemy.orm import Session
 
 from app.domain import session_flow as flow
 from app.domain.study import CONDITIONS_BY_KIND, StudyConfig, validate_condition
+from app.services.errors import Conflict, Invalid, NotFound, ServiceError
 from app.services.importer import new_participant_code
 from app.storage import audit
 from app.storage.db import Database
@@ -36,20 +37,18 @@ from app.storage.models import (
 CONSENT_VERSION = "v1"
 
 
-class RunnerError(ValueError):
-    def __init__(self, status: int, detail: str) -> None:
-        super().__init__(detail)
-        self.status, self.detail = status, detail
+# The runner's refusals are the services' kinds (app.services.errors); the name stays for callers.
+RunnerError = ServiceError
 
 
 def create_study(db: Database, name: str, kind: str, config: StudyConfig, actor: str) -> int:
     if kind not in CONDITIONS_BY_KIND:
-        raise RunnerError(422, f"unknown study kind {kind!r}")
+        raise Invalid(f"unknown study kind {kind!r}")
     # Plan one participant now, so an impossible configuration fails at creation, not later.
     try:
         flow.plan_session(kind, config, 0, natural_trials=config.natural_trials)
     except (ValueError, KeyError) as e:
-        raise RunnerError(422, f"study configuration: {e}") from None
+        raise Invalid(f"study configuration: {e}") from None
     with db.write() as s:
         st = Study(name=name, kind=kind, task=config.task, config=config.model_dump())
         s.add(st)
@@ -69,9 +68,9 @@ def add_participant(
     with db.write() as s:
         study = s.get(Study, study_id)
         if study is None:
-            raise RunnerError(404, f"study {study_id} not found")
+            raise NotFound(f"study {study_id} not found")
         if study.source:
-            raise RunnerError(422, "published studies are read-only: create a new study")
+            raise Invalid("published studies are read-only: create a new study")
         index = len(
             list(s.scalars(select(StudySession.id).where(StudySession.study_id == study_id)))
         )
@@ -123,12 +122,12 @@ PLANLESS_ACTIONS = ("open_rating", "open_questionnaire", "close_questionnaire", 
 def _load(s: Session, session_id: int, planless_ok: bool = False) -> Loaded:
     sess = s.get(StudySession, session_id)
     if sess is None:
-        raise RunnerError(404, f"session {session_id} not found")
+        raise NotFound(f"session {session_id} not found")
     study = s.get(Study, sess.study_id)
     cfg = _config(study)
     if sess.participant_index is None:
         if not planless_ok:
-            raise RunnerError(422, "an imported session has no plan: it cannot be run")
+            raise Invalid("an imported session has no plan: it cannot be run")
         plan = flow.SessionPlan(study.kind, 0, cfg.order_design, cfg.master_seed, 0.0, ())
     else:
         plan = flow.plan_session(
@@ -226,7 +225,7 @@ def apply_in(s: Session, session_id: int, action: flow.Action, actor: str) -> bo
     try:
         after = flow.apply_action(ld.plan, ld.facts, action)
     except flow.FlowError as e:
-        raise RunnerError(409, str(e)) from None
+        raise Conflict(str(e)) from None
     if after is ld.facts:
         return False
     _store(s, ld, after, action)
@@ -309,9 +308,9 @@ def open_rating(db: Database, session_id: int, episode_id: int, item: str, actor
             .where(Episode.id == episode_id)
         )
         if owner is None:
-            raise RunnerError(404, f"episode {episode_id} not found")
+            raise NotFound(f"episode {episode_id} not found")
         if owner != session_id:
-            raise RunnerError(422, f"episode {episode_id} does not belong to session {session_id}")
+            raise Invalid(f"episode {episode_id} does not belong to session {session_id}")
         rated = s.scalar(
             select(Rating.id).where(
                 Rating.session_id == session_id,
@@ -320,8 +319,7 @@ def open_rating(db: Database, session_id: int, episode_id: int, item: str, actor
             )
         )
         if rated is not None:
-            raise RunnerError(
-                409,
+            raise Conflict(
                 f"episode {episode_id} is already rated for {item!r}: redo the trial to rate again",
             )
         apply_in(s, session_id, flow.Action("open_rating", episode_id=episode_id, item=item), actor)
@@ -332,10 +330,10 @@ def open_questionnaire(db: Database, session_id: int, actor: str) -> list[str]:
     with db.write() as s:
         sess = s.get(StudySession, session_id)
         if sess is None:
-            raise RunnerError(404, f"session {session_id} not found")
+            raise NotFound(f"session {session_id} not found")
         blocks = _config(s.get(Study, sess.study_id)).questionnaires
         if not blocks:
-            raise RunnerError(422, "this study has no questionnaire blocks")
+            raise Invalid("this study has no questionnaire blocks")
         apply_in(s, session_id, flow.Action("open_questionnaire", blocks=tuple(blocks)), actor)
     return list(blocks)
 
@@ -348,19 +346,19 @@ def recording_request(
         ld = _load(s, session_id)
         step = flow.next_step(ld.plan, ld.facts)
         if step.trial is None:
-            raise RunnerError(409, f"nothing to record: {step.message}")
+            raise Conflict(f"nothing to record: {step.message}")
         try:
             flow.validate_action(
                 ld.plan, ld.facts, flow.Action("start_recording", trial=step.trial.key)
             )
         except flow.FlowError as e:
-            raise RunnerError(409, str(e)) from None
+            raise Conflict(str(e)) from None
         cfg = _config(ld.study)
         mode = step.trial.controller_mode
         if mode.startswith("bc:") and not mode[3:].isdigit():
             model_id = cfg.models.get(mode[3:])
             if model_id is None:
-                raise RunnerError(422, f"no {mode[3:]} BC model chosen for this study")
+                raise Invalid(f"no {mode[3:]} BC model chosen for this study")
             mode = f"bc:{model_id}"
         return {
             "trial_id": ld.trial_ids[step.trial.key],
@@ -378,7 +376,7 @@ def study_overview(db: Database, study_id: int) -> dict[str, Any]:
     with db.read() as s:
         study = s.get(Study, study_id)
         if study is None:
-            raise RunnerError(404, f"study {study_id} not found")
+            raise NotFound(f"study {study_id} not found")
         sessions = list(
             s.scalars(
                 select(StudySession)

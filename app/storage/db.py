@@ -24,9 +24,25 @@ def is_sqlite(url: str) -> bool:
     return make_url(url).get_backend_name() == "sqlite"
 
 
+# A link that drops mid-transaction (the controller on the robot-side machine) must not leave
+# a server backend holding row locks that block the retries for ever: the server ends a
+# transaction left idle for 30 s, a statement waits at most 15 s for a lock (then fails, and
+# the caller's retry loop tries again), and TCP keepalives find a dead peer within ~25 s.
+PG_CONNECT_ARGS = {
+    "options": "-c idle_in_transaction_session_timeout=30000 -c lock_timeout=15000",
+    "connect_timeout": 10,
+    "keepalives": 1,
+    "keepalives_idle": 10,
+    "keepalives_interval": 5,
+    "keepalives_count": 3,
+}
+
+
 def make_engine(url: str, busy_timeout_ms: int = 30000) -> Engine:
     if not is_sqlite(url):
-        return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
+        return create_engine(
+            url, pool_pre_ping=True, pool_size=10, max_overflow=20, connect_args=PG_CONNECT_ARGS
+        )
     db_path = make_url(url).database
     if db_path and db_path != ":memory:":
         Path(db_path).parent.mkdir(parents=True, exist_ok=True)

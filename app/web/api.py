@@ -15,7 +15,7 @@ from sqlalchemy.orm import Session
 from app.services import exporter
 from app.services.exporter import neutralise
 from app.services.outcomes import AnswerRow, RatingRow, answer_rows, rating_rows
-from app.services.ratings import RatingError, list_ratings, submit_rating
+from app.services.ratings import list_ratings, submit_rating
 from app.storage import repo
 from app.storage.models import STEP_ARRAYS, Study
 from app.web.deps import get_db, read_session
@@ -212,10 +212,7 @@ def export(
         include_demographics=demographics,
         heads_log=settings.data_dir / HEADS_LOG,
     )
-    try:
-        stream = exporter.export_study(get_db(request), study_id, format, opts)
-    except exporter.ExportError as e:
-        raise HTTPException(e.status, str(e)) from None
+    stream = exporter.export_study(get_db(request), study_id, format, opts)
     name = f"study-{study_id}-{format}.zip"
     return StreamingResponse(
         stream,
@@ -238,20 +235,17 @@ def post_rating(request: Request, session_id: int, body: RatingIn):
     """A rating entered by the experimenter (e.g. from a paper form): stored with the
     account as its source, so it is never mistaken for the participant's tablet."""
     username = request.state.user.username
-    try:
-        res = submit_rating(
-            get_db(request),
-            session_id,
-            body.value,
-            body.client_request_id,
-            body.episode_id,
-            body.item,
-            actor=username,
-            source="experimenter",
-            source_ref=username,
-        )
-    except RatingError as e:
-        raise HTTPException(e.status, e.detail) from None
+    res = submit_rating(
+        get_db(request),
+        session_id,
+        body.value,
+        body.client_request_id,
+        body.episode_id,
+        body.item,
+        actor=username,
+        source="experimenter",
+        source_ref=username,
+    )
     return JSONResponse(res.rating, status_code=201 if res.created else 200)
 
 

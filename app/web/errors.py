@@ -19,6 +19,8 @@ from fastapi.routing import APIRoute
 from pydantic import BaseModel, Field
 from sqlalchemy.exc import DataError
 
+from app.services.errors import ServiceError
+
 
 class ErrorOut(BaseModel):
     detail: str
@@ -74,6 +76,11 @@ def install(app: FastAPI) -> None:
             status_code=422,
             content={"detail": f"a number is outside the range the database can store: {text}"},
         )
+
+    @app.exception_handler(ServiceError)
+    async def _refused(_request: Request, exc: ServiceError) -> JSONResponse:
+        # The one place a service's refusal becomes an HTTP answer: its kind names the status.
+        return JSONResponse(status_code=exc.status, content={"detail": exc.detail})
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:

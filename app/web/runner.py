@@ -50,25 +50,15 @@ class Exclusion(BaseModel):
     reason: str = Field(min_length=1, max_length=500)
 
 
-def _err(e: runner.RunnerError) -> HTTPException:
-    return HTTPException(e.status, e.detail)
-
-
 @router.post("/api/studies", status_code=201, tags=["api"], responses=ERRORS)
 def create_study(request: Request, body: NewStudy, user=Depends(auth.require_user)) -> dict:
-    try:
-        sid = runner.create_study(get_db(request), body.name, body.kind, body.config, user.username)
-    except runner.RunnerError as e:
-        raise _err(e) from None
+    sid = runner.create_study(get_db(request), body.name, body.kind, body.config, user.username)
     return {"id": sid}
 
 
 @router.get("/api/studies/{study_id}/overview", tags=["api"], responses=ERRORS)
 def overview(request: Request, study_id: int) -> dict:
-    try:
-        return runner.study_overview(get_db(request), study_id)
-    except runner.RunnerError as e:
-        raise _err(e) from None
+    return runner.study_overview(get_db(request), study_id)
 
 
 @router.post(
@@ -77,10 +67,7 @@ def overview(request: Request, study_id: int) -> dict:
 def add_participant(
     request: Request, study_id: int, body: NewParticipant, user=Depends(auth.require_user)
 ) -> dict:
-    try:
-        return runner.add_participant(get_db(request), study_id, body.model_dump(), user.username)
-    except runner.RunnerError as e:
-        raise _err(e) from None
+    return runner.add_participant(get_db(request), study_id, body.model_dump(), user.username)
 
 
 def _exclude(request: Request, model, row_id: int, reason: str, actor: str) -> dict:
@@ -142,10 +129,7 @@ def exclude_episode(
 
 @router.get("/api/sessions/{session_id}", tags=["api"], responses=ERRORS)
 def session_state(request: Request, session_id: int) -> dict:
-    try:
-        return runner.session_view(get_db(request), session_id)
-    except runner.RunnerError as e:
-        raise _err(e) from None
+    return runner.session_view(get_db(request), session_id)
 
 
 @router.post("/api/sessions/{session_id}/actions", tags=["api"], responses=ERRORS)
@@ -160,10 +144,7 @@ def session_action(
         consent_version=body.consent_version,
         section_position=body.section_position,
     )
-    try:
-        return runner.act(get_db(request), session_id, action, user.username)
-    except runner.RunnerError as e:
-        raise _err(e) from None
+    return runner.act(get_db(request), session_id, action, user.username)
 
 
 def _controller(request: Request) -> str:
@@ -188,10 +169,7 @@ def _replay_episode(request: Request) -> int | None:
 )
 def record(request: Request, session_id: int, user=Depends(auth.require_user)) -> dict:
     db = get_db(request)
-    try:
-        req = runner.recording_request(db, session_id, _replay_episode(request))
-    except runner.RunnerError as e:
-        raise _err(e) from None
+    req = runner.recording_request(db, session_id, _replay_episode(request))
     try:
         r = httpx.post(f"{_controller(request)}/episodes", json=req, timeout=5)
     except httpx.HTTPError as e:
@@ -306,8 +284,6 @@ def new_study(
             models=models,
         )
         sid = runner.create_study(get_db(request), name, kind, cfg, user.username)
-    except runner.RunnerError as e:
-        raise _err(e) from None
     except ValueError as e:
         raise HTTPException(422, str(e).splitlines()[0]) from None
     return RedirectResponse(f"/studies/{sid}", status_code=303)
@@ -327,19 +303,13 @@ def add_participant_form(
         "gender": gender or None,
         "robot_experience": robot_experience or None,
     }
-    try:
-        out = runner.add_participant(get_db(request), study_id, demo, user.username)
-    except runner.RunnerError as e:
-        raise _err(e) from None
+    out = runner.add_participant(get_db(request), study_id, demo, user.username)
     return RedirectResponse(f"/sessions/{out['session_id']}", status_code=303)
 
 
 @router.get("/sessions/{session_id}", response_class=HTMLResponse, include_in_schema=False)
 def session_page(request: Request, session_id: int) -> HTMLResponse:
-    try:
-        view = runner.session_view(get_db(request), session_id)
-    except runner.RunnerError as e:
-        raise _err(e) from None
+    view = runner.session_view(get_db(request), session_id)
     return templates.TemplateResponse(
         request, "session.html", {"v": view, "consent_version": runner.CONSENT_VERSION}
     )

@@ -20,7 +20,7 @@ from app.domain.questionnaires import get_block
 from app.domain.questionnaires import item as questionnaire_item
 from app.domain.session_flow import Action
 from app.services import runner
-from app.services.ratings import LIKERT_ANCHORS, RatingError, submit_rating
+from app.services.ratings import LIKERT_ANCHORS, submit_rating
 from app.storage.models import Rating, StudySession
 from app.web import auth
 from app.web.deps import get_db
@@ -134,23 +134,20 @@ def tablet_rate(request: Request, token: str, body: TabletRating):
     open_ = _open_rating(db, sid)
     item = (open_ or {}).get("item", "performance")
     is_open = bool(open_) and open_["episode_id"] == body.episode_id
-    try:
-        # Not open (any more): only a retry of an answer stored before it closed is answered.
-        res = submit_rating(
-            db,
-            sid,
-            body.value,
-            body.client_request_id,
-            body.episode_id,
-            item,
-            actor=f"tablet:{token_id}",
-            only_existing=not is_open,
-            close_open_rating=is_open,
-            source="tablet",
-            source_ref=f"tablet_token:{token_id}",
-        )
-    except RatingError as e:
-        raise HTTPException(e.status, e.detail) from None
+    # Not open (any more): only a retry of an answer stored before it closed is answered.
+    res = submit_rating(
+        db,
+        sid,
+        body.value,
+        body.client_request_id,
+        body.episode_id,
+        item,
+        actor=f"tablet:{token_id}",
+        only_existing=not is_open,
+        close_open_rating=is_open,
+        source="tablet",
+        source_ref=f"tablet_token:{token_id}",
+    )
     return JSONResponse(res.rating, status_code=201 if res.created else 200)
 
 
@@ -173,22 +170,19 @@ def tablet_answer(request: Request, token: str, body: TabletAnswer):
     except ValueError as e:
         raise HTTPException(422, str(e)) from None
     open_blocks = _open_questionnaire(db, sid)
-    try:
-        res = submit_rating(
-            db,
-            sid,
-            body.value,
-            body.client_request_id,
-            None,
-            body.item,
-            actor=f"tablet:{token_id}",
-            only_existing=block.id not in open_blocks,
-            scale=(block.scale_min, block.scale_max),
-            source="tablet",
-            source_ref=f"tablet_token:{token_id}",
-        )
-    except RatingError as e:
-        raise HTTPException(e.status, e.detail) from None
+    res = submit_rating(
+        db,
+        sid,
+        body.value,
+        body.client_request_id,
+        None,
+        body.item,
+        actor=f"tablet:{token_id}",
+        only_existing=block.id not in open_blocks,
+        scale=(block.scale_min, block.scale_max),
+        source="tablet",
+        source_ref=f"tablet_token:{token_id}",
+    )
     wanted = {it.id for b in open_blocks for it in get_block(b).items}
     if wanted and wanted <= set(_answered(db, sid)):
         # Every item answered: the questionnaire closes and the tablet locks again.
@@ -233,10 +227,7 @@ def unpair_tablet(request: Request, session_id: int, user=Depends(auth.require_u
     responses={404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 422: {"model": ErrorOut}},
 )
 def open_questionnaire(request: Request, session_id: int, user=Depends(auth.require_user)) -> dict:
-    try:
-        blocks = runner.open_questionnaire(get_db(request), session_id, user.username)
-    except runner.RunnerError as e:
-        raise HTTPException(e.status, e.detail) from None
+    blocks = runner.open_questionnaire(get_db(request), session_id, user.username)
     return {"open_questionnaire": blocks}
 
 
@@ -247,8 +238,5 @@ def open_questionnaire(request: Request, session_id: int, user=Depends(auth.requ
 def open_rating(
     request: Request, session_id: int, body: OpenRating, user=Depends(auth.require_user)
 ) -> dict:
-    try:
-        runner.open_rating(get_db(request), session_id, body.episode_id, body.item, user.username)
-    except runner.RunnerError as e:
-        raise HTTPException(e.status, e.detail) from None
+    runner.open_rating(get_db(request), session_id, body.episode_id, body.item, user.username)
     return {"open_rating": body.model_dump()}

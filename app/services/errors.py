@@ -1,0 +1,28 @@
+"""What a service refuses, by kind, without HTTP: the web layer maps each kind to one status in
+one place (``app.main``), the CLI to exit code 2 with the message as its one line."""
+
+from __future__ import annotations
+
+
+class ServiceError(ValueError):
+    """A request a service refuses; ``str(e)`` is the message for the user."""
+
+    status = 422  # the web layer's answer for this kind (kept here so one table rules)
+
+    @property
+    def detail(self) -> str:
+        return str(self)
+
+
+class NotFound(ServiceError):
+    status = 404
+
+
+class Conflict(ServiceError):
+    """Allowed in general, not in the state things are in now (or a duplicate)."""
+
+    status = 409
+
+
+class Invalid(ServiceError):
+    status = 422
