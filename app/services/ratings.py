@@ -86,18 +86,7 @@ def submit_rating(
                 if sess is None:
                     raise NotFound(f"session {session_id} not found")
                 if episode_id is not None:
-                    owner = s.scalar(
-                        select(Section.session_id)
-                        .join(Trial, Trial.section_id == Section.id)
-                        .join(Episode, Episode.trial_id == Trial.id)
-                        .where(Episode.id == episode_id)
-                    )
-                    if owner is None:
-                        raise NotFound(f"episode {episode_id} not found")
-                    if owner != session_id:
-                        raise Invalid(
-                            f"episode {episode_id} does not belong to session {session_id}"
-                        )
+                    check_episode_in_session(s, episode_id, session_id)
                 earlier = s.scalar(
                     select(Rating.id).where(
                         Rating.session_id == session_id,
@@ -143,14 +132,27 @@ def submit_rating(
     raise AssertionError("unreachable")
 
 
+def _owner(s, episode_id: int) -> int | None:
+    return s.scalar(
+        select(Section.session_id)
+        .join(Trial, Trial.section_id == Section.id)
+        .join(Episode, Episode.trial_id == Trial.id)
+        .where(Episode.id == episode_id)
+    )
+
+
+def check_episode_in_session(s, episode_id: int, session_id: int) -> None:
+    """NotFound for an unknown episode, Invalid for one of another session."""
+    owner = _owner(s, episode_id)
+    if owner is None:
+        raise NotFound(f"episode {episode_id} not found")
+    if owner != session_id:
+        raise Invalid(f"episode {episode_id} does not belong to session {session_id}")
+
+
 def episode_session(db: Database, episode_id: int) -> int | None:
     with db.read() as s:
-        return s.scalar(
-            select(Section.session_id)
-            .join(Trial, Trial.section_id == Section.id)
-            .join(Episode, Episode.trial_id == Trial.id)
-            .where(Episode.id == episode_id)
-        )
+        return _owner(s, episode_id)
 
 
 def list_ratings(db: Database, session_id: int) -> list[dict]:

@@ -19,6 +19,7 @@ from app.domain import session_flow as flow
 from app.domain.study import CONDITIONS_BY_KIND, StudyConfig, validate_condition
 from app.services.errors import Conflict, Invalid, NotFound, ServiceError
 from app.services.importer import new_participant_code
+from app.services.ratings import check_episode_in_session
 from app.storage import audit
 from app.storage.db import Database
 from app.storage.models import (
@@ -301,16 +302,7 @@ def _store(s: Session, ld: Loaded, after: flow.SessionFacts, a: flow.Action) -> 
 def open_rating(db: Database, session_id: int, episode_id: int, item: str, actor: str) -> None:
     """Show the rating of ``episode_id`` on the session's tablet (the domain's open_rating)."""
     with db.write() as s:
-        owner = s.scalar(
-            select(Section.session_id)
-            .join(Trial, Trial.section_id == Section.id)
-            .join(Episode, Episode.trial_id == Trial.id)
-            .where(Episode.id == episode_id)
-        )
-        if owner is None:
-            raise NotFound(f"episode {episode_id} not found")
-        if owner != session_id:
-            raise Invalid(f"episode {episode_id} does not belong to session {session_id}")
+        check_episode_in_session(s, episode_id, session_id)
         rated = s.scalar(
             select(Rating.id).where(
                 Rating.session_id == session_id,
