@@ -33,7 +33,9 @@ def test_load_short_form_on_sqlite(imported_sqlite_template, tmp_path):
     shutil.copy(imported_sqlite_template, path)
     url = f"sqlite:///{path}"
     lt.prepare_database(url, tmp_path, None, migrate=False, import_data=False)
-    cfg = lt.LoadConfig(seconds=10, tablets=16, dashboards=2, baseline=False)
+    # 20 s: the recording chain needs a whole episode (3 s) and its rating inside the load window
+    # while 16 tablets queue on SQLite's one write lock; 10 s left no episode on a busy machine.
+    cfg = lt.LoadConfig(seconds=20, tablets=16, dashboards=2, baseline=False)
     report = lt.run_load_test(url, tmp_path / "run", cfg)
     lt.print_report(report)
     f = report.figures
