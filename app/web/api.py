@@ -257,59 +257,17 @@ def get_ratings(request: Request, session_id: int) -> list[dict]:
 # --- outcome data: a study's ratings and questionnaire answers (rows of app.services.outcomes)
 
 
-class RatingRowOut(BaseModel):
-    rating_id: int
-    participant: str = Field(description="participant code")
-    session_id: int
-    episode_id: int
-    section_position: int
-    condition: str
-    block: int | None
-    trial: int = Field(description="trial position in its section")
-    item: str
-    value: int
-    scale_min: int
-    scale_max: int
-    submitted_at: str | None
-    source: str = Field(description="tablet | experimenter | import")
-    source_ref: str | None = Field(
-        None, description="tablet_token:ID for a tablet, the account name for an experimenter"
-    )
-    client_request_id: str
-    episode_excluded: bool
-    episode_incomplete: bool
-    participant_excluded: bool
-
-
+# The rows are the services' own dataclasses (app.services.outcomes), so the API, the CSV and
+# the exports describe a rating with one set of fields.
 class RatingRowPage(BaseModel):
-    items: list[RatingRowOut]
+    items: list[RatingRow]
     total: int
     page: int
     page_size: int
 
 
-class AnswerRowOut(BaseModel):
-    rating_id: int
-    participant: str = Field(description="participant code")
-    session_id: int
-    block: str = Field(description="questionnaire block id")
-    item: str = Field(description="block.N")
-    item_left: str | None = Field(None, description="anchor at scale_min")
-    item_right: str | None = Field(None, description="anchor at scale_max")
-    item_version: str | None
-    reversed: bool | None
-    value: int
-    scale_min: int
-    scale_max: int
-    submitted_at: str | None
-    source: str = Field(description="tablet | experimenter | import")
-    source_ref: str | None
-    client_request_id: str
-    participant_excluded: bool
-
-
 class AnswerRowPage(BaseModel):
-    items: list[AnswerRowOut]
+    items: list[AnswerRow]
     total: int
     page: int
     page_size: int
