@@ -71,8 +71,17 @@ defined in all 60 (9 hold durations are lower bounds, 1 withdrawal velocity cens
 end). HBF-1 is undefined in 11: in 9 the hand is already held out at step 0 (a plateau from the
 first row on), so there is no reach in the recording, and in 2 it barely leaves the away zone
 (it hovers 0.08-0.17 m from rest and creeps out without one moving step before its plateau). So
-all four HBFs are defined in 49 of the 60; the other 11 lack a reach the recording never saw,
-and inventing one would be a guess. The robot hand of one evaluation guided-BC run never leaves
+all four HBFs are defined in 49 of the 60. Re-checked one by one (2026-12-16, subject/trial):
+7 are held out from the first row with at most 3 cm of further approach (5/2, 6/2, 13/3, 13/4,
+15/3, 15/4) or hover 0.07-0.12 m from rest without a reach (3/1): no reach is in the recording,
+so HBF-1 is undefined there under any rule, and the issue's target of 55/60 is out of reach of
+the data (at most 53). In 4 the rule is the limit: 1/1 and 9/3 start 0.15-0.25 m out and
+approach 5-6 cm more, and 4/3 and 6/3 approach slowly, 0.07 -> 0.18 m and 0.11 -> 0.21 m over
+16-20 steps (about 5 mm/step, inside the per-step rest jitter of 13 mm/step at the 95th
+percentile), so every step of the approach is "still" and joins the hold. Separating a slow
+approach from a hold needs the net displacement over a window, not a per-step rate; narrowing
+``hold_near_peak`` (tried: 0.02-0.05 m) recovers only 1/1. Left as it is, and visible: these
+episodes are drawn by the review script and flagged on their pages. The robot hand of one evaluation guided-BC run never leaves
 home (no reach). These are the recordings, not the rules.
 
 Threshold defaults, from the published data (speeds of the median-5 smoothed trajectories) and
