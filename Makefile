@@ -46,6 +46,8 @@ bench: setup-dev
 lint: setup-dev
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	# Type checks: strict for app.domain and app.storage ([tool.mypy] in pyproject.toml).
+	$(VENV)/bin/mypy
 
 format: setup-dev
 	$(VENV)/bin/ruff format .

@@ -239,7 +239,7 @@ def cmd_run_job(args: argparse.Namespace) -> int:
 def cmd_create_user(args: argparse.Namespace) -> int:
     import getpass
 
-    from app.web.auth import AuthError, create_user
+    from app.services.accounts import AuthError, create_user
 
     if args.password_stdin:
         password = sys.stdin.readline().rstrip("\n")
@@ -261,8 +261,8 @@ def _demo_admin(db) -> None:
 
     from sqlalchemy import func, select
 
+    from app.services.accounts import create_user
     from app.storage.models import User
-    from app.web.auth import create_user
 
     with db.read() as s:
         if s.scalar(select(func.count(User.id))):

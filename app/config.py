@@ -5,6 +5,9 @@ Every field here is documented in README.md's configuration table; a test fails 
 
 from __future__ import annotations
 
+import logging
+import os
+import secrets
 from functools import lru_cache
 from pathlib import Path
 
@@ -12,7 +15,39 @@ from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 ROOT = Path(__file__).resolve().parents[1]
-DEV_SECRET = "dev-secret-change-me"
+MIN_SECRET_BYTES = 32
+SECRET_FILE = "secret_key"
+log = logging.getLogger("app.config")
+
+
+def load_or_create_secret(data_dir: Path) -> str:
+    """The secret kept in the data folder, created (random, mode 0600) on first use.
+
+    No usable default ships with the code: a cookie signed with a public string would be an
+    admin login on every lab network that runs the quick start. Several servers that share
+    logins need one secret: set APP_SECRET_KEY on each, or share the data folder.
+    """
+    path = Path(data_dir) / SECRET_FILE
+    try:
+        text = path.read_text().strip()
+    except FileNotFoundError:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        key = secrets.token_urlsafe(48)
+        try:
+            # O_EXCL: two processes starting at once (server and controller) keep one secret.
+            fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        except FileExistsError:
+            return load_or_create_secret(data_dir)
+        with os.fdopen(fd, "w") as f:
+            f.write(key + "\n")
+        log.info("event=secret_created path=%s", path)
+        return key
+    if path.stat().st_mode & 0o077:
+        os.chmod(path, 0o600)
+        log.warning("event=secret_mode_fixed path=%s (was readable by others; now 0600)", path)
+    if len(text.encode()) < MIN_SECRET_BYTES:
+        raise ValueError(f"{path}: the secret is shorter than {MIN_SECRET_BYTES} bytes")
+    return text
 
 
 class Settings(BaseSettings):
@@ -23,7 +58,13 @@ class Settings(BaseSettings):
         f"sqlite:///{ROOT / 'var' / 'app.db'}",
         description="SQLAlchemy URL: sqlite:///PATH or postgresql+psycopg://USER@HOST:PORT/DB",
     )
-    secret_key: str = Field(DEV_SECRET, description="signs session cookies and tablet tokens")
+    secret_key: str = Field(
+        "",
+        description=(
+            "signs tablet tokens, CSRF tokens and controller commands; at least 32 bytes. "
+            "Unset: a random one is created in APP_DATA_DIR/secret_key (mode 0600) on first run"
+        ),
+    )
     host: str = Field("127.0.0.1", description="address `python -m app serve` binds to")
     port: int = Field(8000, description="port `python -m app serve` binds to")
     data_dir: Path = Field(ROOT / "var", description="folder for models, exports and job files")
@@ -38,14 +79,23 @@ class Settings(BaseSettings):
     controller_url: str = Field(
         "http://127.0.0.1:8001", description="the controller process the session runner drives"
     )
+    public_url: str = Field(
+        "http://127.0.0.1:8000",
+        description="the web app's address as a browser reaches it (the controller links to it)",
+    )
     log_level: str = Field("info", description="debug | info | warning | error")
 
     @model_validator(mode="after")
     def _refuse_dev_defaults(self) -> Settings:
         if self.env not in {"dev", "test", "production"}:
             raise ValueError(f"APP_ENV must be dev, test or production, not {self.env!r}")
-        if self.env == "production" and self.secret_key == DEV_SECRET:
-            raise ValueError("APP_SECRET_KEY must be set to a non-default value in production")
+        if not self.secret_key:
+            self.secret_key = load_or_create_secret(self.data_dir)
+        elif len(self.secret_key.encode()) < MIN_SECRET_BYTES and self.env != "test":
+            raise ValueError(
+                f"APP_SECRET_KEY must be at least {MIN_SECRET_BYTES} bytes "
+                f"(got {len(self.secret_key.encode())}); unset it to have one generated"
+            )
         return self
 
 

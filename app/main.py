@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import logging
+import tempfile
 import threading
+from collections.abc import AsyncIterator, Awaitable, Callable
 from contextlib import asynccontextmanager
+from pathlib import Path
 from urllib.parse import quote
 
-from fastapi import Depends, FastAPI, Request
+from fastapi import Depends, FastAPI, Request, Response
 from fastapi.responses import RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from app.config import ROOT, Settings, get_settings
+from app.services import archive
 from app.storage.db import Database
 from app.web import account, admin, api, auth, bc, errors, pages, results, runner, tablet, uploads
 
@@ -40,7 +44,7 @@ def create_app(settings: Settings | None = None, db: Database | None = None) -> 
     settings = settings or get_settings()
 
     @asynccontextmanager
-    async def lifespan(app_: FastAPI):
+    async def lifespan(app_: FastAPI) -> AsyncIterator[None]:
         # The results pages are cached per database state; computing them once at start-up
         # keeps even the first visit fast (tests start many apps and skip this).
         if settings.env != "test":
@@ -49,6 +53,10 @@ def create_app(settings: Settings | None = None, db: Database | None = None) -> 
 
     application = FastAPI(
         lifespan=lifespan,
+        # Every body is bounded before it is read (a declared Content-Length answers at once;
+        # a chunked body stops at the limit): JSON and forms are small; the import route
+        # raises its own limit to the archive's.
+        max_body_size=errors.SMALL_BODY_BYTES,
         title="Process-oriented imitation learning lab",
         version="0.1.0",
         description="Studies, demonstrations, ratings and analyses for HRI imitation learning.",
@@ -56,11 +64,16 @@ def create_app(settings: Settings | None = None, db: Database | None = None) -> 
     application.state.settings = settings
     application.state.db = db or Database(settings.database_url, settings.sqlite_busy_timeout_ms)
     application.state.login_limiter = auth.LoginLimiter()
+    # Extraction folders of uploads a killed process left behind (another live server's stay).
+    archive.clean_stale_work_dirs(settings.data_dir / "tmp")
+    archive.clean_stale_work_dirs(Path(tempfile.gettempdir()))
 
     errors.install(application)
 
     @application.middleware("http")
-    async def _security_headers(request: Request, call_next):
+    async def _security_headers(
+        request: Request, call_next: Callable[[Request], Awaitable[Response]]
+    ) -> Response:
         response = await call_next(request)
         h = response.headers
         h.setdefault("X-Content-Type-Options", "nosniff")
@@ -88,6 +101,9 @@ def create_app(settings: Settings | None = None, db: Database | None = None) -> 
     application.include_router(runner.router, dependencies=logged_in)
     application.include_router(pages.router, dependencies=logged_in)
     application.mount("/static", StaticFiles(directory=str(ROOT / "static")), name="static")
+    # Outside FastAPI's own body-limit layer, which answers some 413s itself in plain text.
+    build = application.build_middleware_stack
+    application.build_middleware_stack = lambda: errors.JsonTooLarge(build())  # type: ignore[method-assign]
     return application
 
 

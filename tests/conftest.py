@@ -1,4 +1,6 @@
-"""Shared fixtures. The published data set is read from ../shared beside the repo (CI has it)."""
+"""Shared fixtures. The published data set is read from ../shared beside the repo (CI has it);
+a unit test that needs some episode, not the published one, builds it with
+tests/harness/episodes.py (``make_episode``) instead."""
 
 from __future__ import annotations
 
@@ -8,6 +10,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# One secret for this test process and every server and controller it starts (they inherit the
+# environment), so the web server's signed commands are the controller's; never a fixed string.
+os.environ.setdefault("APP_SECRET_KEY", __import__("secrets").token_urlsafe(36))
 PUBLISHED_DIR = Path(
     os.environ.get(
         "APP_TEST_PUBLISHED_DIR",

@@ -111,6 +111,7 @@ def test_evaluation_tests_equal_scipy_on_the_reported_values(results):
             assert t["d_z"] == pytest.approx(d.mean() / d.std(ddof=1), rel=1e-9)
 
 
+@pytest.mark.slow
 def test_excluding_the_frozen_episode_drops_it(imported_db):
     sid = _sid(imported_db, "evaluation")
     all_ = evaluation(imported_db, sid, AnalysisSettings())
@@ -149,6 +150,7 @@ def test_likert_ratings_flow_into_the_interpreter(imported_db):
             assert v["p_holm"] >= raw - 1e-15
 
 
+@pytest.mark.slow
 def test_results_pages_and_json_twins(imported_db, client_for):
     c = client_for(imported_db)
     for kind, marker in (
@@ -174,6 +176,7 @@ def test_results_pages_and_json_twins(imported_db, client_for):
     assert c.get("/api/studies/999/results").status_code == 404
 
 
+@pytest.mark.slow
 def test_reproduce_writes_report_and_results(published_dir, tmp_path, capsys):
     from app.cli import main
 
@@ -197,6 +200,7 @@ def test_reproduce_writes_report_and_results(published_dir, tmp_path, capsys):
     assert main(["reproduce", str(tmp_path / "nope"), "--out", str(out), "--no-bc"]) == 2
 
 
+@pytest.mark.slow
 def test_cached_results_follow_a_new_rating(imported_db, client_for):
     from app.storage import repo
 

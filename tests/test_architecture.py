@@ -36,7 +36,7 @@ def test_no_upward_import():
         for path in sorted((APP / pkg).rglob("*.py")):
             for line, module in _imports(path):
                 target = module.split(".")[1]
-                if target in (pkg, "config", "logs") or target in allowed:
+                if target in (pkg, "config", "logs", "signing") or target in allowed:
                     continue
                 wrong.append(f"{path.relative_to(APP.parent)}:{line} imports {module}")
     assert wrong == []

@@ -31,6 +31,7 @@ from app.bc import (
 )
 from app.bc.policy import StackedGaussianMLP, init_layers
 from app.bc.train import split_seed
+from tests.harness.episodes import make_episode
 
 LIMITS = np.array(PEPPER_JOINT_LIMITS)
 SMALL = PolicyConfig(hidden=(32, 32))
@@ -143,10 +144,9 @@ def test_means_within_joint_limits_for_extreme_inputs():
     assert np.abs(unsquashed.act_batch(states)[0]).max() > 10  # the squash is what bounds μ
 
 
-def test_act_is_batch_one_mean(published):
+def test_act_is_batch_one_mean():
     pol = random_policy()
-    ep = next(e for e in published.episodes if e.condition == "wizard_of_oz")
-    states = stack_windows(ep.arrays["observation"], 10, "repeat_first")
+    states = stack_windows(make_episode(noise=0.003)["observation"], 10, "repeat_first")
     mu, _ = pol.act_batch(states)
     single = np.array([pol.act(s) for s in states])
     np.testing.assert_allclose(single, mu, rtol=1e-6, atol=1e-7)

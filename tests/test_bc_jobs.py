@@ -159,6 +159,7 @@ def test_cli_train_and_evaluate(imported_db, monkeypatch, tmp_path, capsys):
         get_settings.cache_clear()
 
 
+@pytest.mark.slow
 def test_reproduce_fills_bc(published_dir, tmp_path):
     from app.cli import main
 
@@ -188,6 +189,7 @@ def test_reproduce_fills_bc(published_dir, tmp_path):
     assert "Behavioural cloning" in (out / "report.html").read_text()
 
 
+@pytest.mark.slow
 def test_leave_one_participant_out(imported_db, monkeypatch, tmp_path, capsys):
     from app.cli import main
     from app.config import get_settings

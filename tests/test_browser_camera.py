@@ -6,6 +6,7 @@ One test drives the real page in Debian's Chromium with a fake camera fed by the
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import threading
 import time
@@ -18,9 +19,12 @@ from sqlalchemy import select
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
+from app import signing
 from app.controller.browser_camera import TAKEN_OVER, BrowserCamera
 from app.controller.pose import PoseEstimator, PoseSample
 from app.controller.robot import FakeClock
+from app.controller.service import LOGIN_COOKIE
+from app.services.controller_client import ControllerClient
 from app.storage.models import Step
 from tests.conftest import CHROMIUM, CHROMIUM_ARGS, replay_and_trial, start_controller
 from tests.test_pose import _frame_640x480, astronaut, pose_model  # noqa: F401 - fixtures
@@ -57,6 +61,19 @@ def browser_controller(imported_db, pose_model):  # noqa: F811 - the imported fi
         yield base
 
 
+def _login() -> dict[str, str]:
+    """The cookie the controller gives a logged-in experimenter (from a web app ticket)."""
+    who = {"uid": 1, "user": "test-experimenter", "role": "experimenter"}
+    value = signing.cookie_value(os.environ["APP_SECRET_KEY"], who)
+    return {"Cookie": f"{LOGIN_COOKIE}={value}"}
+
+
+def _ticket() -> str:
+    return signing.issue_ticket(
+        os.environ["APP_SECRET_KEY"], 1, "test-experimenter", "experimenter"
+    )
+
+
 def _ws(base: str) -> str:
     return base.replace("http://", "ws://") + "/camera/ws"
 
@@ -85,9 +102,17 @@ def test_acks_state_and_stale_frames(browser_controller, person_jpeg, blank_jpeg
     st = httpx.get(base + "/state").json()
     assert st["pose_source"] == "browser" and st["pose_ok"] is False
     assert st["browser_camera"]["connected"] is False and st["browser_camera"]["frames"] == 0
-    assert httpx.get(base + "/camera").status_code == 200
+    assert httpx.get(base + "/camera").status_code == 401  # a login first
+    with httpx.Client() as c:
+        assert (
+            c.get(base + "/camera", params={"ticket": _ticket()}, follow_redirects=True).status_code
+            == 200
+        )
+    # Without the login cookie no frame reaches the pose model.
+    with pytest.raises(InvalidStatus):
+        connect(_ws(base))
 
-    with connect(_ws(base)) as ws:
+    with connect(_ws(base), additional_headers=_login()) as ws:
         hello = json.loads(ws.recv(timeout=10))["hello"]
         assert hello["max_age_s"] == MAX_AGE_S and (hello["width"], hello["height"]) == (640, 480)
         assert hello["period_s"] > 0 and 0 < hello["jpeg_quality"] <= 1
@@ -133,7 +158,7 @@ def test_acks_state_and_stale_frames(browser_controller, person_jpeg, blank_jpeg
         assert st["browser_camera"]["bad_frames"] == 1
 
         # A second page takes over; the first is closed when it sends its next frame.
-        with connect(_ws(base)) as ws2:
+        with connect(_ws(base), additional_headers=_login()) as ws2:
             json.loads(ws2.recv(timeout=10))
             ws.send(person_jpeg)
             with pytest.raises(ConnectionClosed) as closed:
@@ -147,7 +172,7 @@ def test_acks_state_and_stale_frames(browser_controller, person_jpeg, blank_jpeg
 
     # Another web site open in the same browser cannot feed poses.
     with pytest.raises(InvalidStatus) as refused:
-        connect(_ws(base), origin="http://elsewhere.example")
+        connect(_ws(base), origin="http://elsewhere.example", additional_headers=_login())
     assert refused.value.response.status_code == 403
 
 
@@ -181,7 +206,10 @@ def test_age_is_counted_from_arrival(pose_model, person_jpeg, blank_jpeg):  # no
 
 
 def test_replay_controller_takes_no_browser_frames(imported_db):
-    with start_controller(imported_db.url) as base, connect(_ws(base)) as ws:
+    with (
+        start_controller(imported_db.url) as base,
+        connect(_ws(base), additional_headers=_login()) as ws,
+    ):
         with pytest.raises(ConnectionClosed) as closed:
             ws.recv(timeout=10)
         assert closed.value.rcvd.code == 1008 and "browser" in closed.value.rcvd.reason
@@ -193,6 +221,7 @@ def _new_trial(db) -> tuple[int, int]:
     return src.id, trial
 
 
+@pytest.mark.slow
 def test_episode_records_browser_poses(browser_controller, imported_db, person_jpeg):
     base = browser_controller
     replay, trial = _new_trial(imported_db)
@@ -214,7 +243,7 @@ def test_episode_records_browser_poses(browser_controller, imported_db, person_j
                 latencies.append(a["latency_ms"])
             time.sleep(max(0.0, period - (time.perf_counter() - t0)))
 
-    with connect(_ws(base)) as ws:
+    with connect(_ws(base), additional_headers=_login()) as ws:
         json.loads(ws.recv(timeout=10))
         sender = threading.Thread(target=stream, args=(ws,), daemon=True)
         sender.start()
@@ -222,7 +251,7 @@ def test_episode_records_browser_poses(browser_controller, imported_db, person_j
             time.sleep(0.01)
         body = {"trial_id": trial, "mode": "wizard_of_oz", "study_id": 3,
                 "replay_episode_id": replay, "steps": steps, "step_period": period}  # fmt: skip
-        r = httpx.post(base + "/episodes", json=body)
+        r = ControllerClient(base, os.environ["APP_SECRET_KEY"]).post("/episodes", body)
         assert r.status_code == 200, r.text
         eid = r.json()["episode_id"]
         # Frames for the first half of the episode, then none.
@@ -282,7 +311,7 @@ def test_camera_page_in_chromium(browser_controller, person_jpeg, tmp_path):
         try:
             page = browser.new_page()
             page.on("pageerror", lambda e: errors.append(str(e)))
-            page.goto(browser_controller + "/camera")
+            page.goto(browser_controller + "/camera?ticket=" + _ticket())
             page.wait_for_function(
                 "window.cameraStats && window.cameraStats.ok >= 10", timeout=30_000
             )

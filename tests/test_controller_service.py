@@ -11,6 +11,8 @@ import httpx
 import pytest
 from sqlalchemy import func, select
 
+from app import signing
+from app.services.controller_client import ControllerClient
 from app.storage.models import Episode, Step, Trial
 from tests.conftest import replay_and_trial, start_controller
 
@@ -21,6 +23,11 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def controller(imported_db):
     with start_controller(imported_db.url) as base:
         yield base
+
+
+def ctl(base: str) -> ControllerClient:
+    """The web server's side: commands signed with the secret both processes share."""
+    return ControllerClient(base, os.environ["APP_SECRET_KEY"])
 
 
 def _woz_and_trial(db) -> tuple[int, int]:
@@ -43,18 +50,22 @@ def _wait_idle(base, timeout=15.0):
     raise AssertionError("episode did not end")
 
 
+@pytest.mark.slow
 def test_episode_live_stream_and_estop(controller, imported_db):
     base = controller
     replay, trial = _woz_and_trial(imported_db)
     body = {"trial_id": trial, "mode": "wizard_of_oz", "study_id": 3, "replay_episode_id": replay}
-    r = httpx.post(base + "/episodes", json=body)
+    r = ctl(base).post("/episodes", body)
     assert r.status_code == 200, r.text
     eid = r.json()["episode_id"]
-    assert httpx.post(base + "/episodes", json=body).status_code == 409  # one at a time
+    assert ctl(base).post("/episodes", body).status_code == 409  # one at a time
 
     # The live stream while the episode runs: count messages over one second.
     t0, n, last = time.monotonic(), 0, None
-    with httpx.stream("GET", base + "/live", timeout=10) as resp:
+    live_headers = {
+        signing.HEADER: signing.sign_request(os.environ["APP_SECRET_KEY"], "GET", "/live")
+    }
+    with httpx.stream("GET", base + "/live", headers=live_headers, timeout=10) as resp:
         for line in resp.iter_lines():
             if line.startswith("data: "):
                 last = json.loads(line[6:])
@@ -80,7 +91,7 @@ def test_episode_live_stream_and_estop(controller, imported_db):
         s.add(t2)
         s.flush()
         trial2 = t2.id
-    eid2 = httpx.post(base + "/episodes", json={**body, "trial_id": trial2}).json()["episode_id"]
+    eid2 = ctl(base).post("/episodes", {**body, "trial_id": trial2}).json()["episode_id"]
     time.sleep(0.6)
     assert httpx.post(base + "/estop").json()["estop"] is True
     st = _wait_idle(base, 2.0)
@@ -88,22 +99,22 @@ def test_episode_live_stream_and_estop(controller, imported_db):
     q1 = st["joints"]
     time.sleep(0.3)
     assert httpx.get(base + "/state").json()["joints"] == q1  # nothing moves
-    assert httpx.post(base + "/episodes", json={**body, "trial_id": trial2}).status_code == 409
+    assert ctl(base).post("/episodes", {**body, "trial_id": trial2}).status_code == 409
     with imported_db.read() as s:
         ep2 = s.get(Episode, eid2)
         assert ep2.incomplete and "estopped" in ep2.flags and 0 < ep2.n_steps < 60
-    assert httpx.post(base + "/estop/release").json()["estop"] is False
-    assert httpx.get(base + "/").status_code == 200
+    assert ctl(base).post("/estop/release").json()["estop"] is False
 
 
 def test_bad_requests(controller, imported_db):
     base = controller
-    assert httpx.post(base + "/episodes", json={"trial_id": 1, "mode": "dance"}).status_code == 422
-    r = httpx.post(base + "/episodes", json={"trial_id": 10**6, "mode": "wizard_of_oz",
+    assert ctl(base).post("/episodes", {"trial_id": 1, "mode": "dance"}).status_code == 422
+    r = ctl(base).post("/episodes", {"trial_id": 10**6, "mode": "wizard_of_oz",
                                              "replay_episode_id": 1})  # fmt: skip
     assert r.status_code == 404
 
 
+@pytest.mark.slow
 def test_delay_diversion_is_sized_with_the_study_prior(controller, imported_db, published):
     """diversion:RBF-1 takes its prior from the study's normal runs and records what it chose."""
     from app.controller.diversion_prior import study_prior
@@ -126,7 +137,7 @@ def test_delay_diversion_is_sized_with_the_study_prior(controller, imported_db, 
 
     body = {"trial_id": trial_id, "mode": "diversion:RBF-1", "study_id": src.study_id,
             "replay_episode_id": src.id, "steps": 40}  # fmt: skip
-    r = httpx.post(controller + "/episodes", json=body)
+    r = ctl(controller).post("/episodes", body)
     assert r.status_code == 200, r.text
     eid = r.json()["episode_id"]
     st = _wait_idle(controller)
@@ -149,6 +160,7 @@ def test_delay_diversion_is_sized_with_the_study_prior(controller, imported_db, 
     assert httpx.get(controller + "/state").json()["robot_health"] == {}  # the simulator
 
 
+@pytest.mark.slow
 def test_recorded_diversion_runs_are_checked_within_the_run(controller, imported_db, client_for):
     """A controller-recorded diversion run keeps both streams; the analyses measure r inside it."""
     from app.services.analyses import AnalysisSettings, rbf_interpreter
@@ -158,7 +170,7 @@ def test_recorded_diversion_runs_are_checked_within_the_run(controller, imported
         src, trial_id = replay_and_trial(imported_db, f"diversion:{rbf}")
         body = {"trial_id": trial_id, "mode": f"diversion:{rbf}", "study_id": src.study_id,
                 "replay_episode_id": src.id}  # fmt: skip
-        r = httpx.post(controller + "/episodes", json=body)
+        r = ctl(controller).post("/episodes", body)
         assert r.status_code == 200, r.text
         made[rbf] = r.json()["episode_id"]
         assert not _wait_idle(controller)["last_error"]

@@ -1,6 +1,6 @@
 """The crash loop's short form: ``kill -9`` of the real server and controller processes in the
-middle of a session, with the checks of scripts/crash_loop.py after every round (the full form:
-``python scripts/crash_loop.py --rounds 20 [--db postgres]``).
+middle of a session, with the checks of tests/harness/crash_loop.py after every round (the full
+form: ``python scripts/crash_loop.py --rounds 20 [--db postgres]``).
 
 Kills are aimed in part (a rating submit in flight, an episode half recorded) so that the cases
 that matter are met in every run, not only when the random moment happens to fall on them.
@@ -8,27 +8,14 @@ that matter are met in every run, not only when the random moment happens to fal
 
 from __future__ import annotations
 
-import importlib.util
 import shutil
-import sys
-from pathlib import Path
 
 import pytest
 
 from tests.conftest import new_pg_database
+from tests.harness import crash_loop as cl
 
-ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [pytest.mark.crash, pytest.mark.slow]
-
-
-def _harness():
-    name = "crash_loop_harness"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / "crash_loop.py")
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod  # dataclasses resolve their module by name
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
 
 
 def _assert_held(report, rounds: int, kills: dict[str, int]) -> None:
@@ -52,7 +39,6 @@ def _assert_held(report, rounds: int, kills: dict[str, int]) -> None:
 
 
 def test_crash_loop_on_sqlite(imported_sqlite_template, tmp_path):
-    cl = _harness()
     path = tmp_path / "crash.db"
     shutil.copy(imported_sqlite_template, path)
     url = f"sqlite:///{path}"
@@ -68,7 +54,6 @@ def test_crash_loop_on_sqlite(imported_sqlite_template, tmp_path):
 
 @pytest.mark.postgres
 def test_crash_loop_on_postgresql(pg_server, published_dir, tmp_path):
-    cl = _harness()
     url = new_pg_database(pg_server)
     cl.prepare_database(url, tmp_path, published_dir)
     cfg = cl.CrashConfig(

@@ -38,6 +38,7 @@ from app.domain.features import compute_features
 from app.domain.robots.pepper import clamp, hand_pose
 from app.domain.segmentation import segment
 from app.domain.tasks.fistbump import STEP_PERIOD, FistBumpParams
+from tests.harness.episodes import make_episode
 
 R = 0.5
 
@@ -143,13 +144,14 @@ def test_realised_ratio_on_published_woz(published, rbf):
         assert abs(np.median(r) - R) <= one_step + 1e-9
 
 
-def test_transforms_are_causal(published):
+def test_transforms_are_causal():
     """Changing the future of the streams never changes a past command."""
-    ep = _woz_streams(published)[3]
-    joints, hand = ep.arrays["joints"], ep.arrays["human_hand"]
+    ep = make_episode(noise=0.002, seed=3)
+    joints, hand = ep["joints"], ep["human_hand"]
     rng = np.random.default_rng(0)
     for rbf in ("RBF-1", "RBF-2", "RBF-3", "RBF-4", "RBF-5", "RBF-6"):
         a, _ = divert_episode(rbf, joints, hand, hand_pose)
+        assert np.abs(a[:25] - joints[:25]).max() > 1e-3, rbf  # the transform acts before the cut
         cut = 25
         j2 = joints.copy()
         j2[cut:] += rng.normal(0, 0.2, j2[cut:].shape)

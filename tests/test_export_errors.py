@@ -7,6 +7,8 @@ import io
 import json
 import zipfile
 
+import pytest
+
 from app.cli import main
 from app.config import get_settings
 
@@ -92,6 +94,7 @@ def test_export_errors_on_the_command_line(imported_db, monkeypatch, capsys, tmp
     assert manifest["exported_by"].startswith("cli:")
 
 
+@pytest.mark.slow
 def test_estop_release_and_stop_through_the_web_app_are_audited(imported_db, client_for):
     from sqlalchemy import select
 

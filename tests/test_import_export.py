@@ -67,6 +67,7 @@ def _arrays_by_key(db):
     return out
 
 
+@pytest.mark.slow
 def test_import_counts_orders_and_idempotence(any_db, published_dir, published):
     summary = import_published(any_db, published_dir)
     assert dict(summary.created) == COUNTS
@@ -99,6 +100,7 @@ def test_import_counts_orders_and_idempotence(any_db, published_dir, published):
         assert s.scalar(select(func.count(Step.id))) == 363 * 60
 
 
+@pytest.mark.slow
 def test_published_export_reimports_to_the_same_numbers(any_db, published_dir, tmp_path, db):
     import_published(any_db, published_dir)
     out = tmp_path / "export"
@@ -201,6 +203,7 @@ def _run(capsys, *argv):
     return rc, out.out, out.err
 
 
+@pytest.mark.slow
 def test_cli_import_and_export(monkeypatch, sqlite_url, published_dir, tmp_path, capsys):
     from app.config import get_settings
 
@@ -260,6 +263,7 @@ def _copy_data(published_dir, tmp_path):
         ),
     ],
 )
+@pytest.mark.slow
 def test_malformed_data_exits_2_with_one_line_and_writes_nothing(
     monkeypatch, sqlite_url, published_dir, tmp_path, capsys, mangle, message
 ):

@@ -103,6 +103,7 @@ def test_home_pose_matches_published_home(published):
     assert np.allclose(kin.HOME_POSE, np.median(first_q, axis=0), atol=0.01)
 
 
+@pytest.mark.slow
 def test_fk_against_published_recordings(published):
     """Tolerances, and why.
 
@@ -135,6 +136,7 @@ def test_fk_against_published_recordings(published):
     assert np.percentile(np.concatenate(still), 95) < 0.01
 
 
+@pytest.mark.slow
 def test_fk_lag_and_hand_point_choice(published):
     """The joints and hand files line up at lag 0, and r_hand is the best URDF hand point."""
     lag0 = kin.fk_check(published, lag=0)
@@ -213,6 +215,7 @@ def test_sim_hand_pose_is_fk_of_joints():
         st.tuples(joint_vectors, st.floats(0.01, 1.0), st.integers(1, 30)), min_size=1, max_size=6
     )
 )
+@pytest.mark.slow
 def test_sim_closed_form_equals_tick_by_tick(commands):
     a, ca = _sim()
     b, cb = _sim()

@@ -7,28 +7,16 @@ scripts; what is asserted is that nothing failed and nothing was lost.
 
 from __future__ import annotations
 
-import importlib.util
 import shutil
-import sys
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+from tests.harness import load as lt
+
 pytestmark = [pytest.mark.load, pytest.mark.slow]
 
 
-def _module(name: str, file: str):
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, ROOT / "scripts" / file)
-        mod = importlib.util.module_from_spec(spec)
-        sys.modules[name] = mod  # dataclasses resolve their module by name
-        spec.loader.exec_module(mod)
-    return sys.modules[name]
-
-
 def test_load_short_form_on_sqlite(imported_sqlite_template, tmp_path):
-    lt = _module("load_test_harness", "load_test.py")
     path = tmp_path / "load.db"
     shutil.copy(imported_sqlite_template, path)
     url = f"sqlite:///{path}"

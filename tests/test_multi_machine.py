@@ -71,6 +71,7 @@ class CuttableProxy:
 
 
 @pytest.mark.postgres
+@pytest.mark.slow
 def test_recording_survives_a_dropped_database_link(pg_server):
     url = new_pg_database(pg_server)
     port = int(url.rsplit(":", 1)[1].split("/")[0])

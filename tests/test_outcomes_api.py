@@ -378,6 +378,7 @@ def test_published_studies_have_no_ratings(imported_db, client_for):
 
 
 @pytest.mark.browser
+@pytest.mark.slow
 def test_ratings_section_in_the_browser(built):
     sync_api = pytest.importorskip("playwright.sync_api")
     if not CHROMIUM.exists():

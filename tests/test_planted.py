@@ -5,8 +5,6 @@ the censored flags right."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import pytest
 
@@ -25,57 +23,15 @@ from app.domain.tasks.fistbump import (
     hbf4_withdraw_velocity,
     rbf2_reach_velocity,
 )
-
-DT = 0.05
-REST = np.array([0.55, 0.15, 0.85])
-TOWARD = np.array([-1.0, 0.0, 0.35]) / np.linalg.norm([-1.0, 0.0, 0.35])  # out and up
-HOLD_DIST = 0.3
-
-
-@dataclass
-class Planted:
-    traj: np.ndarray
-    reach: tuple[int, int]  # [start, end) in recording steps (may start < 0 / end > T)
-    hold: tuple[int, int]
-    withdraw: tuple[int, int]
-    reach_speed: float  # m/step over the observed part
-    withdraw_speed: float
-
-
-def planted(
-    reach_start: int, reach_len: int, hold_len: int, withdraw_len: int, T: int = 60,
-    rest: np.ndarray = REST, dist: float = HOLD_DIST, offset: int = 0,
-) -> Planted:  # fmt: skip
-    """Constant-speed reach and withdrawal along one line, a still hold, rest elsewhere.
-
-    ``offset`` shifts the recording window: the recording shows steps offset..offset+T of the
-    true movement, so a positive offset starts the recording mid-reach.
-    """
-    total = max(T + offset, reach_start + reach_len + hold_len + withdraw_len + 10)
-    s = np.zeros(total)
-    r0, r1 = reach_start, reach_start + reach_len
-    h1 = r1 + hold_len
-    w1 = h1 + withdraw_len
-    s[r0 : r1 + 1] = np.linspace(0, dist, reach_len + 1)
-    s[r1 : h1 + 1] = dist
-    s[h1 : w1 + 1] = np.linspace(dist, 0, withdraw_len + 1)
-    traj = rest + s[:, None] * TOWARD
-    window = traj[offset : offset + T]
-
-    def obs(a: int, b: int) -> tuple[int, int]:
-        return a - offset, b - offset
-
-    return Planted(
-        window, obs(r0, r1), obs(r1, h1), obs(h1, w1),
-        dist / reach_len, dist / withdraw_len,
-    )  # fmt: skip
-
-
-def _arrays(human: np.ndarray) -> dict:
-    T = len(human)
-    return {"human_hand": human, "robot_hand": np.tile([0.0, -0.15, 0.6], (T, 1)),
-            "robot_ori": np.zeros((T, 3)), "joints": np.zeros((T, 6))}  # fmt: skip
-
+from tests.harness.episodes import (
+    DT,
+    HOLD_DIST,
+    REST,
+    TOWARD,
+    episode_arrays,
+    make_episode,
+    planted,
+)
 
 CASES = {
     "whole": dict(reach_start=6, reach_len=6, hold_len=8, withdraw_len=7),
@@ -94,7 +50,7 @@ def test_boundaries_and_velocities_are_recovered(name):
     seg = segment(p.traj, HUMAN_HAND_PARAMS)
     b = seg.boundaries()
     params = FistBumpParams()
-    arrays = _arrays(p.traj)
+    arrays = episode_arrays(p.traj)
     # Hold boundaries, always inside the recording here.
     assert abs(seg.hold_start - p.hold[0]) <= 1, (seg.hold_start, p.hold)
     assert abs(seg.hold_end - p.hold[1]) <= 1, (seg.hold_end, p.hold)
@@ -134,7 +90,7 @@ def test_tracking_noise_and_single_frame_outliers():
         seg = segment(noisy, HUMAN_HAND_PARAMS)
         errs.append([seg.reach_start - p.reach[0], seg.hold_start - p.hold[0],
                      seg.hold_end - p.hold[1], seg.withdraw_end - p.withdraw[1]])  # fmt: skip
-        v = hbf1_reach_velocity(_arrays(noisy))
+        v = hbf1_reach_velocity(episode_arrays(noisy))
         speed_err.append(abs(v.value - p.reach_speed / DT) / (p.reach_speed / DT))
     errs = np.abs(np.array(errs))
     assert np.median(errs, axis=0).max() <= 1
@@ -145,16 +101,16 @@ def test_tracking_noise_and_single_frame_outliers():
 def test_a_recording_that_starts_in_the_hold_has_no_reach():
     """The reach happened before the recording: its velocity is undefined, not invented."""
     p = planted(reach_start=0, reach_len=5, hold_len=15, withdraw_len=6, offset=8)
-    v = hbf1_reach_velocity(_arrays(p.traj))
+    v = hbf1_reach_velocity(episode_arrays(p.traj))
     assert v.value is None and "no reach in the recording" in v.reason
     assert segment(p.traj).boundaries()["hold_start"]["state"] == CENSORED_START
-    d = hbf2_hold_duration(_arrays(p.traj))
+    d = hbf2_hold_duration(episode_arrays(p.traj))
     assert d.status == "bound" and d.bound == "lower"
 
 
 def test_dropping_censored_values_is_a_setting():
     p = planted(**CASES["starts mid-reach"])
-    v = hbf1_reach_velocity(_arrays(p.traj), FistBumpParams(censored="undefined"))
+    v = hbf1_reach_velocity(episode_arrays(p.traj), FistBumpParams(censored="undefined"))
     assert v.value is None and "censored" in v.reason
 
 
@@ -171,3 +127,29 @@ def test_the_robot_reach_from_home_is_observed_and_measured():
                   "joints": np.zeros((len(p.traj), 6))}  # fmt: skip
         v = rbf2_reach_velocity(arrays)
         assert v.status == "ok" and v.value == pytest.approx(p.reach_speed / DT, rel=0.05)
+
+
+def test_the_episode_factory_plants_consistent_arrays():
+    """make_episode: the published layout, the mapping observation -> human_hand of the
+    published data, the robot hand its joints' forward kinematics, and the planted truth."""
+    from app.domain.features import compute_hbfs, compute_rbfs
+    from app.domain.published import RECORDING_FILES
+    from app.domain.robots import pepper as kin
+
+    a = make_episode(reach_steps=6, hold_steps=8, robot_delay=3)
+    assert {f: (60, n) for n, f in RECORDING_FILES.values()} == {k: v.shape for k, v in a.items()}
+    w = a["observation"][:, :3]
+    np.testing.assert_allclose(a["human_hand"], np.c_[w[:, 2] + 0.75, -w[:, 0], 0.9 - w[:, 1]])
+    pos, ori = kin.hand_pose(a["joints"])
+    np.testing.assert_allclose(a["robot_hand"], pos)
+    np.testing.assert_allclose(a["robot_ori"], ori)
+    hbf, rbf = compute_hbfs("fistbump", a), compute_rbfs("fistbump", a)
+    assert hbf["HBF-1"].value == pytest.approx(HOLD_DIST / (6 * DT), rel=0.05)
+    assert hbf["HBF-2"].value == pytest.approx(8 * DT, abs=DT)
+    assert rbf["RBF-1"].value == pytest.approx(3 * DT, abs=DT)
+    assert make_episode(speed=0.5)["human_hand"][12] == pytest.approx(REST + 0.15 * TOWARD)
+    late = make_episode(start_mid_reach=True)
+    assert compute_hbfs("fistbump", late)["HBF-1"].censored == "start"
+    noisy = make_episode(noise=0.003, seed=1)
+    assert 0.001 < np.std(noisy["human_hand"] - a["human_hand"]) < 0.005
+    np.testing.assert_array_equal(noisy["joints"], make_episode(noise=0.003, seed=2)["joints"])

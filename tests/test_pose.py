@@ -23,6 +23,7 @@ from app.controller.pose import (
     ReplayPoseSource,
     check_pose_model,
 )
+from tests.harness.episodes import make_episode
 
 ROOT = Path(__file__).resolve().parents[1]
 BUILD_SCRIPT = ROOT / "scripts" / "build_pose_model.py"
@@ -164,9 +165,8 @@ def test_video_source_errors(pose_model, tmp_path):
         PoseEstimator(tmp_path / "missing.task")
 
 
-def test_replay_source_over_a_published_episode(published):
-    ep = published.by_experiment("human_feature_experiment")[0]
-    obs = ep.arrays["observation"]
+def test_replay_source_over_an_episode():
+    obs = make_episode()["observation"]
     src = ReplayPoseSource(obs, step_s=0.05, t0=1.0)
     samples = list(src)
     assert len(samples) == len(obs) == len(src)

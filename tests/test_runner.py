@@ -210,6 +210,7 @@ def test_session_view_says_a_tablet_is_paired(imported_db, client_for):
     assert exp.get(f"/api/sessions/{sid}").json()["tablet_paired"] is False
 
 
+@pytest.mark.slow
 def test_exclusions_keep_data_visible_but_out_of_the_analyses(imported_db, client_for):
     from app.storage import repo
 

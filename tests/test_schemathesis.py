@@ -84,6 +84,7 @@ def app_env(tmp_path_factory, imported_sqlite_template):
     suppress_health_check=list(HealthCheck),
     derandomize=True,
 )
+@pytest.mark.slow
 def test_api_conforms_to_its_schema(case, app_env):
     if case.path_parameters and "token" in case.path_parameters:
         case.path_parameters["token"] = app_env["token"]

@@ -110,6 +110,7 @@ def test_rbf_grid_agrees_with_scipy_and_is_invariant_to_normalisation():
     assert t["verdict"].startswith("depends on thresholds")
 
 
+@pytest.mark.slow
 def test_results_carry_status_counts_and_grids_quickly(imported_db):
     from app.services.analyses import AnalysisSettings, evaluation, hbf_selection, rbf_interpreter
 

@@ -643,6 +643,7 @@ def _check_invariants(plan: SessionPlan, before: SessionFacts, facts: SessionFac
 @pytest.mark.parametrize("kind", KINDS)
 @settings(max_examples=120, deadline=None)
 @given(data=hs.data())
+@pytest.mark.slow
 def test_random_valid_actions_keep_the_flow_sound(kind: str, data) -> None:
     plan = PLANS[kind]
     facts = SessionFacts()

@@ -18,10 +18,34 @@ def test_every_setting_is_documented_in_the_readme():
     assert missing == [], f"settings missing from README.md's configuration table: {missing}"
 
 
-def test_production_refuses_the_default_secret():
-    with pytest.raises(ValidationError, match="APP_SECRET_KEY must be set"):
-        Settings(env="production")
-    assert Settings(env="production", secret_key="s3cret-for-real").env == "production"
+def test_a_short_secret_is_refused_outside_tests(tmp_path):
+    with pytest.raises(ValidationError, match="APP_SECRET_KEY must be at least 32 bytes"):
+        Settings(env="production", secret_key="x", data_dir=tmp_path)
+    with pytest.raises(ValidationError, match="at least 32 bytes"):
+        Settings(env="dev", secret_key="s3cret-for-real", data_dir=tmp_path)
+    long = "k" * 32
+    assert Settings(env="production", secret_key=long, data_dir=tmp_path).secret_key == long
+
+
+def test_no_default_secret_one_is_created_in_the_data_folder(tmp_path, monkeypatch):
+    import stat
+
+    monkeypatch.delenv("APP_SECRET_KEY", raising=False)  # the suite's own is in the environment
+
+    first = Settings(env="dev", data_dir=tmp_path / "var").secret_key
+    path = tmp_path / "var" / "secret_key"
+    assert len(first.encode()) >= 32
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    # Kept: the next start (and the controller beside the server) signs with the same one.
+    assert Settings(env="production", data_dir=tmp_path / "var").secret_key == first
+    # Another data folder, another secret: nothing public is shared between installations.
+    assert Settings(env="dev", data_dir=tmp_path / "other").secret_key != first
+    path.chmod(0o644)
+    assert Settings(env="dev", data_dir=tmp_path / "var").secret_key == first
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600
+    path.write_text("short\n")
+    with pytest.raises(ValidationError, match="shorter than 32 bytes"):
+        Settings(env="dev", data_dir=tmp_path / "var")
 
 
 def test_unknown_env_is_refused():
@@ -34,10 +58,11 @@ def test_bad_settings_exit_2_with_one_line(monkeypatch, capsys):
     from app.config import get_settings
 
     monkeypatch.setenv("APP_ENV", "production")
+    monkeypatch.setenv("APP_SECRET_KEY", "too-short")
     get_settings.cache_clear()
     try:
         assert main(["migrate"]) == 2
     finally:
         get_settings.cache_clear()
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "APP_SECRET_KEY must be set" in err
+    assert len(err.splitlines()) == 1 and "APP_SECRET_KEY must be at least 32 bytes" in err

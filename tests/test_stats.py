@@ -97,6 +97,7 @@ def test_wilcoxon_asymptotic_matches_scipy(kind: str, seed: int, n: int, zero_me
 
 @pytest.mark.parametrize("zero_method", ZERO_METHODS)
 @pytest.mark.parametrize("seed", [10, 11, 12, 13])
+@pytest.mark.slow
 def test_wilcoxon_exact_with_ties_and_zeros_matches_scipy_permutation(
     seed: int, zero_method: str
 ) -> None:
@@ -193,6 +194,7 @@ def test_dz_ci_solves_the_noncentral_t_equations_and_matches_large_sample_formul
     assert hi == pytest.approx(d + 1.959964 * se, abs=2e-3)
 
 
+@pytest.mark.slow
 def test_dz_and_dav_ci_coverage_by_simulation() -> None:
     """Both 95% intervals cover the true effect in about 95% of simulated studies."""
     rng = np.random.default_rng(2024)
@@ -242,6 +244,7 @@ def test_power_block_in_paired_test() -> None:
     assert res["power"]["achieved_power"] >= 0.8
 
 
+@pytest.mark.slow
 def test_holm_matches_statsmodels() -> None:
     rng = np.random.default_rng(5)
     for _ in range(20):

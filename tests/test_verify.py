@@ -23,6 +23,7 @@ def _run(monkeypatch, db, capsys, *args):
     return rc, out.out, out.err
 
 
+@pytest.mark.slow
 def test_verify_passes_then_names_the_first_broken_link(imported_db, monkeypatch, capsys, tmp_path):
     rc, out, _ = _run(monkeypatch, imported_db, capsys)
     assert rc == 0 and "audit chain intact" in out
@@ -38,6 +39,7 @@ def test_verify_passes_then_names_the_first_broken_link(imported_db, monkeypatch
     assert rc == 2 and err.startswith("error: audit event 1: content does not match its hash")
 
 
+@pytest.mark.slow
 def test_verify_checks_export_manifests(imported_db, monkeypatch, capsys, tmp_path):
     from app.services.exporter import export_study
 
@@ -149,6 +151,7 @@ TAMPER = [
 
 
 @pytest.mark.parametrize("case", TAMPER, ids=[c[0] for c in TAMPER])
+@pytest.mark.slow
 def test_verify_names_each_kind_of_tampered_row(
     imported_db, client_for, monkeypatch, capsys, tmp_path, case
 ):
@@ -173,6 +176,7 @@ def test_verify_names_each_kind_of_tampered_row(
     assert rc == 2 and expected.format(**fmt) in err, err
 
 
+@pytest.mark.slow
 def test_verify_notices_a_truncated_chain_tail(
     imported_db, client_for, monkeypatch, capsys, tmp_path
 ):
@@ -198,6 +202,7 @@ def test_verify_notices_a_truncated_chain_tail(
     assert rc == 2 and f"expected head {head} is not in the audit chain" in err
 
 
+@pytest.mark.slow
 def test_an_export_records_the_head_and_verify_checks_it(
     imported_db, client_for, monkeypatch, capsys, tmp_path
 ):
@@ -236,6 +241,7 @@ def test_experimenter_ratings_exports_and_exclusions_are_attributed(imported_db,
     assert ("tablet", "rating") not in evs
 
 
+@pytest.mark.slow
 def test_migrate_records_a_database_written_before_the_ledger(sqlite_url, published_dir):
     """An existing database gets its rows vouched for once, at the upgrade; never again."""
     from app.services.importer import import_published

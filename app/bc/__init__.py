@@ -5,12 +5,17 @@ from app.bc.dataset import BCDataset, build_dataset, episode_pairs, stack_window
 from app.bc.evaluate import (
     Comparison,
     EpisodeError,
+    Evaluation,
     PairedTest,
+    common_label_offset,
+    compare_errors,
     compare_models,
     episode_imitation_error,
+    evaluate_policies,
     imitation_errors,
     paired_test,
     per_participant,
+    summarise,
 )
 from app.bc.policy import (
     JOINT_NAMES,
@@ -20,6 +25,7 @@ from app.bc.policy import (
     StateWindow,
     load_policy,
     save_policy,
+    task_joint_limits,
 )
 from app.bc.train import TrainConfig, TrainedPolicy, train_policies, train_reference
 
@@ -29,6 +35,7 @@ __all__ = [
     "BCDataset",
     "Comparison",
     "EpisodeError",
+    "Evaluation",
     "LoadedPolicy",
     "PairedTest",
     "PolicyConfig",
@@ -36,15 +43,20 @@ __all__ = [
     "TrainConfig",
     "TrainedPolicy",
     "build_dataset",
+    "common_label_offset",
+    "compare_errors",
     "compare_models",
     "episode_imitation_error",
     "episode_pairs",
+    "evaluate_policies",
     "imitation_errors",
     "load_policy",
     "paired_test",
     "per_participant",
     "save_policy",
     "stack_windows",
+    "summarise",
+    "task_joint_limits",
     "train_policies",
     "train_reference",
 ]

@@ -31,6 +31,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from app.domain.tasks import FISTBUMP
+
 PAD_RULES = ("repeat_first", "zeros", "drop")
 
 
@@ -93,7 +95,7 @@ def stack_windows(observation: np.ndarray, window: int, pad: str) -> np.ndarray:
 
 def episode_pairs(
     arrays: Mapping[str, np.ndarray],
-    window: int = 10,
+    window: int = FISTBUMP.window,
     label_offset: int = 1,
     pad: str = "repeat_first",
     observation_key: str = "observation",
@@ -116,7 +118,7 @@ def episode_pairs(
 
 def build_dataset(
     episodes: Sequence[Mapping[str, np.ndarray]],
-    window: int = 10,
+    window: int = FISTBUMP.window,
     label_offset: int = 1,
     pad: str = "repeat_first",
     name: str = "",

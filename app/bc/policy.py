@@ -6,7 +6,8 @@ executes μ. Choices the paper leaves open, all parameters of :class:`PolicyConf
 
 * **Hidden layers.** The paper does not state the sizes. The default 3 × 256 ReLU is the recipe
   measured in notes/dependencies.md ("60→3×256 Gaussian MLP").
-* **Joint limits.** μ is kept inside Pepper's joint limits by a scaled tanh,
+* **Joint limits.** μ is kept inside the task's joint limits (``task.joints``, taken from its
+  robot model: Pepper's URDF for fist-bump; :meth:`PolicyConfig.for_task`) by a scaled tanh,
   μ = c + h·tanh(u) with c, h the centre and half-range of each joint's interval. It is smooth,
   so the NLL gradient flows everywhere, and a command can never leave the robot's range.
   Recorded joints can sit slightly outside the limits (DATA-FORMAT.md §3: RShoulderRoll up to
@@ -40,20 +41,24 @@ from typing import Any
 import numpy as np
 import torch
 
-from app.domain.robots import pepper
+from app.domain.tasks import FISTBUMP, Task
 
-JOINT_NAMES: tuple[str, ...] = pepper.JOINT_NAMES
-# Pepper's joint limits in radians, in the order of JOINT_NAMES: the robot model's own.
-PEPPER_JOINT_LIMITS: tuple[tuple[float, float], ...] = tuple(
-    pepper.JOINT_LIMITS[n] for n in JOINT_NAMES
-)
+
+def task_joint_limits(task: Task) -> tuple[tuple[float, float], ...]:
+    """(lower, upper) radians per action joint, from the task's robot (``task.joints``)."""
+    return tuple((j.lower, j.upper) for j in task.joints)
+
+
+# The built-in task's layout; a policy for another task is made with PolicyConfig.for_task.
+JOINT_NAMES: tuple[str, ...] = FISTBUMP.joint_names
+PEPPER_JOINT_LIMITS: tuple[tuple[float, float], ...] = task_joint_limits(FISTBUMP)
 FILE_FORMAT = "pofw-bc-policy/1"
 
 
 @dataclass(frozen=True)
 class PolicyConfig:
-    obs_dim: int = 60
-    act_dim: int = 6
+    obs_dim: int = FISTBUMP.state_dim
+    act_dim: int = FISTBUMP.action_dim
     hidden: tuple[int, ...] = (256, 256, 256)
     log_std_min: float = -5.0
     log_std_max: float = 2.0
@@ -61,6 +66,17 @@ class PolicyConfig:
     joint_limits: tuple[tuple[float, float], ...] = PEPPER_JOINT_LIMITS
     joint_names: tuple[str, ...] = JOINT_NAMES
     min_std: float = 1e-6
+
+    @classmethod
+    def for_task(cls, task: Task, **overrides: Any) -> PolicyConfig:
+        """The policy layout of ``task``: its state and action sizes, joints and limits."""
+        layout: dict[str, Any] = {
+            "obs_dim": task.state_dim,
+            "act_dim": task.action_dim,
+            "joint_limits": task_joint_limits(task),
+            "joint_names": task.joint_names,
+        }
+        return cls(**(layout | overrides))
 
     def __post_init__(self) -> None:
         if len(self.joint_limits) != self.act_dim or len(self.joint_names) != self.act_dim:

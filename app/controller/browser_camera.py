@@ -63,10 +63,11 @@ from starlette.websockets import WebSocket, WebSocketDisconnect, WebSocketState
 from app.controller.loop import LatestPoseInput
 from app.controller.pose import DEFAULT_MODEL_PATH, PoseEstimator, PoseSample
 from app.controller.robot import Clock
+from app.domain.tasks import FISTBUMP
 
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_MAX_AGE_S = 0.25
-DEFAULT_PERIOD_S = 0.05
+DEFAULT_PERIOD_S = FISTBUMP.step_period
 FRAME_WIDTH, FRAME_HEIGHT = 640, 480
 JPEG_QUALITY = 0.8
 # A 640x480 JPEG at quality 0.8 is ~30-80 kB; 4 MB leaves room for large cameras while

@@ -44,6 +44,7 @@ from app.controller.modes import DiversionMode, Mode
 from app.controller.pose import PoseSample, ReplayPoseSource
 from app.controller.robot import Clock, FakeClock, Robot
 from app.domain.robots import pepper as kin
+from app.domain.tasks import FISTBUMP
 
 STAGES = ("capture", "pose", "policy", "send", "total")
 HUMAN_HAND_OFFSET = np.array([0.75, 0.0, 0.9])  # DATA-FORMAT.md §3
@@ -96,7 +97,7 @@ class PoseInput(abc.ABC):
 class ReplayPoseInput(PoseInput):
     """A recorded (T, 6) observation array shown one row per step period from ``start()``."""
 
-    def __init__(self, observation: np.ndarray, step_period: float = 0.05) -> None:
+    def __init__(self, observation: np.ndarray, step_period: float = FISTBUMP.step_period) -> None:
         self.source = ReplayPoseSource(observation, step_period)
 
     def start(self, t0: float) -> None:
@@ -199,7 +200,9 @@ class ReplayWizard(PerformerInput):
     lets go of the robot.
     """
 
-    def __init__(self, robot: Any, joints: np.ndarray, step_period: float = 0.05) -> None:
+    def __init__(
+        self, robot: Any, joints: np.ndarray, step_period: float = FISTBUMP.step_period
+    ) -> None:
         self.robot = robot
         self.joints = np.asarray(joints, dtype=np.float64)
         self.step_period = step_period
@@ -223,8 +226,8 @@ class ReplayWizard(PerformerInput):
 
 @dataclass(frozen=True)
 class LoopConfig:
-    steps: int = 60
-    step_period: float = 0.05
+    steps: int = FISTBUMP.steps
+    step_period: float = FISTBUMP.step_period
     late_tolerance_s: float = 0.005
     watchdog_s: float = 0.5
     speed_fraction: float = 1.0  # passed to send_action

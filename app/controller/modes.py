@@ -56,7 +56,12 @@ class FollowMode(Mode):
     def __init__(self, name: str = "wizard_of_oz") -> None:
         self.name = name
 
-    def command(self, observation, human_hand, performer):
+    def command(
+        self,
+        observation: np.ndarray | None,
+        human_hand: np.ndarray | None,
+        performer: np.ndarray | None,
+    ) -> np.ndarray | None:
         return None if performer is None else np.asarray(performer, dtype=np.float64)
 
 
@@ -76,7 +81,12 @@ class DiversionMode(Mode):
     def reset(self) -> None:
         self.diversion.reset()
 
-    def command(self, observation, human_hand, performer):
+    def command(
+        self,
+        observation: np.ndarray | None,
+        human_hand: np.ndarray | None,
+        performer: np.ndarray | None,
+    ) -> np.ndarray | None:
         if performer is None:
             return None
         return self.diversion.step(performer, human_hand)
@@ -99,7 +109,12 @@ class PolicyMode(Mode):
         self.window.reset()
         self.poses = 0
 
-    def command(self, observation, human_hand, performer):
+    def command(
+        self,
+        observation: np.ndarray | None,
+        human_hand: np.ndarray | None,
+        performer: np.ndarray | None,
+    ) -> np.ndarray | None:
         if observation is None:
             return None
         state = self.window.push(observation)

@@ -41,6 +41,8 @@ from pathlib import Path
 
 import numpy as np
 
+from app.domain.tasks import FISTBUMP
+
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_MODEL_PATH = ROOT / "build" / "pose_landmarker_full.task"
 BUILD_COMMAND = "python scripts/build_pose_model.py"
@@ -274,7 +276,9 @@ class ReplayPoseSource(PoseSource):
     would show at time t (the last step at or before t), for loops driven by a clock.
     """
 
-    def __init__(self, observation: np.ndarray, step_s: float = 0.05, t0: float = 0.0) -> None:
+    def __init__(
+        self, observation: np.ndarray, step_s: float = FISTBUMP.step_period, t0: float = 0.0
+    ) -> None:
         obs = np.asarray(observation, dtype=np.float64)
         if obs.ndim != 2 or obs.shape[1] != 6:
             raise ValueError(f"expected a (T, 6) observation array, got {obs.shape}")

@@ -30,6 +30,15 @@ API:
 
 Episodes left incomplete by an earlier run (a crash, a kill) are listed in ``/state`` as
 ``leftover_incomplete`` and stay as they are.
+
+Who may do what (issue #14; the robot moves next to a person): ``/episodes``, ``/stop`` and the
+live stream take only requests signed by the web server (``app.signing``); ``/estop`` needs no
+login (stopping is always safe); ``/estop/release`` needs the web server's signature or an
+experimenter logged in on the live page. The live page and the camera page need a login: the
+web app's ``/controller`` hands a logged-in user a one-minute ticket that becomes this
+process's cookie. Every POST refuses the content types a cross-origin form can send without a
+CORS preflight and any ``Origin`` but this server's own, so no web page in the experimenter's
+browser can press a button here. ``GET /state`` stays readable for health checks.
 """
 
 from __future__ import annotations
@@ -44,10 +53,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from fastapi import FastAPI, HTTPException, Request, WebSocket
-from fastapi.responses import HTMLResponse, StreamingResponse
+from fastapi import Depends, FastAPI, HTTPException, Request, WebSocket
+from fastapi.responses import HTMLResponse, RedirectResponse, StreamingResponse
 from pydantic import BaseModel, Field
 
+from app import signing
 from app.controller import browser_camera
 from app.controller.diversion_prior import WAITING_RBFS, study_prior
 from app.controller.loop import (
@@ -64,6 +74,8 @@ from app.controller.modes import make_mode, validate_mode
 from app.controller.recorder import EpisodeRecorder, json_safe, leftover_incomplete
 from app.controller.robot import Clock, MonotonicClock, Robot
 from app.domain.diversion import DiversionParams
+from app.domain.tasks import FISTBUMP
+from app.storage import audit
 from app.storage.db import Database
 from app.storage.models import Study
 from app.storage.repo import episode_arrays
@@ -81,8 +93,8 @@ class EpisodeRequest(BaseModel):
     study_id: int | None = None
     r_div: float | None = Field(None, gt=0)
     phi_prior_steps: float | None = Field(None, ge=0)
-    steps: int = Field(60, ge=1, le=10000)
-    step_period: float = Field(0.05, gt=0, le=10)
+    steps: int = Field(FISTBUMP.steps, ge=1, le=10000)
+    step_period: float = Field(FISTBUMP.step_period, gt=0, le=10)
     replay_episode_id: int | None = None
 
 
@@ -334,34 +346,122 @@ def _jsonable(obj: Any) -> Any:
     raise TypeError(type(obj).__name__)
 
 
-def create_app(controller: Controller) -> FastAPI:
-    app = FastAPI(title="pofw controller")
-    app.state.controller = controller
+LOGIN_COOKIE = "controller_login"
+LOGIN_MAX_AGE_S = 8 * 3600
+# What an HTML form (or a no-preflight fetch) can send cross-origin: refused on every POST.
+FORM_TYPES = ("application/x-www-form-urlencoded", "multipart/form-data", "text/plain")
+COMMAND_ROLES = ("experimenter", "admin")
 
-    @app.post("/episodes")
+
+class Guard:
+    """The controller's access rules; see the module docstring."""
+
+    def __init__(self, secret: str, app_url: str) -> None:
+        self.secret = secret
+        self.app_url = app_url.rstrip("/")
+        self.verifier = signing.RequestVerifier(secret)
+        # Requests refused, in /state: an attempt from a foreign page or host shows up there.
+        self.refused = 0
+
+    def refuse(self, request: Request, status: int, detail: str) -> HTTPException:
+        self.refused += 1
+        log.warning(
+            "event=controller_refused path=%s origin=%s client=%s status=%d reason=%s",
+            request.url.path, request.headers.get("origin"),
+            request.client.host if request.client else None, status, detail,
+        )  # fmt: skip
+        return HTTPException(status, detail)
+
+    def login(self, request: Request) -> dict[str, Any] | None:
+        raw = request.cookies.get(LOGIN_COOKIE)
+        return signing.read_cookie(self.secret, raw, LOGIN_MAX_AGE_S) if raw else None
+
+    def same_origin(self, request: Request) -> None:
+        origin = request.headers.get("origin")
+        own = f"{request.url.scheme}://{request.headers.get('host', '')}"
+        if origin is not None and origin != own:
+            raise self.refuse(request, 403, f"cross-origin request from {origin} refused")
+
+    async def post_checks(self, request: Request) -> None:
+        ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if ctype in FORM_TYPES:
+            raise self.refuse(request, 415, f"{ctype} is not accepted; send JSON")
+        self.same_origin(request)
+
+    async def signed(self, request: Request) -> bool:
+        """True when the web server signed this request."""
+        header = request.headers.get(signing.HEADER)
+        if header is None:
+            return False
+        body = await request.body()
+        why = self.verifier.check(header, request.method, request.url.path, body)
+        if why:
+            raise self.refuse(request, 403, why)
+        return True
+
+    async def web_server(self, request: Request) -> None:
+        await self.post_checks(request)
+        if not await self.signed(request):
+            raise self.refuse(
+                request, 401, f"missing {signing.HEADER}: commands come from the web app"
+            )
+
+    async def reader(self, request: Request) -> None:
+        """The live stream: the web server (signed) or a logged-in user of the live page."""
+        if await self.signed(request) or self.login(request):
+            return
+        raise self.refuse(request, 401, f"log in through the web app: {self.app_url}/controller")
+
+    async def experimenter(self, request: Request) -> str | None:
+        """Who releases the e-stop: None for the web server (it audits), else the user."""
+        await self.post_checks(request)
+        if await self.signed(request):
+            return None
+        login = self.login(request)
+        if login is None or login.get("role") not in COMMAND_ROLES:
+            raise self.refuse(
+                request,
+                401,
+                "releasing the e-stop needs an experimenter logged in through the web app",
+            )
+        return str(login["user"])
+
+
+def create_app(controller: Controller, secret: str, app_url: str) -> FastAPI:
+    app = FastAPI(title="pofw controller", docs_url=None, redoc_url=None, openapi_url=None)
+    app.state.controller = controller
+    guard = Guard(secret, app_url)
+    app.state.guard = guard
+
+    @app.post("/episodes", dependencies=[Depends(guard.web_server)])
     def post_episode(req: EpisodeRequest) -> dict[str, Any]:
         return {"episode_id": controller.start_episode(req)}
 
-    @app.post("/stop")
+    @app.post("/stop", dependencies=[Depends(guard.web_server)])
     def post_stop() -> dict[str, Any]:
         controller.stop()
         return {"ok": True}
 
-    @app.post("/estop")
+    @app.post("/estop", dependencies=[Depends(guard.post_checks)])
     def post_estop() -> dict[str, Any]:
         controller.estop()
         return {"ok": True, "estop": True}
 
     @app.post("/estop/release")
-    def post_release() -> dict[str, Any]:
+    def post_release(user: str | None = Depends(guard.experimenter)) -> dict[str, Any]:
         controller.release()
+        if user is not None:
+            # The web server audits the releases it forwards; this one came from the live page.
+            with controller.db.write() as s:
+                audit.record(s, user, "estop_release", None, {"via": "controller live page"})
         return {"ok": True, "estop": False}
 
     @app.get("/state")
     def get_state() -> Any:
-        return json.loads(json.dumps(controller.state(), default=_jsonable))
+        state = {**controller.state(), "refused_requests": guard.refused}
+        return json.loads(json.dumps(state, default=_jsonable))
 
-    @app.get("/live")
+    @app.get("/live", dependencies=[Depends(guard.reader)])
     async def live(request: Request, limit: int | None = None) -> StreamingResponse:
         async def events():
             sent = 0
@@ -375,18 +475,51 @@ def create_app(controller: Controller) -> FastAPI:
 
         return StreamingResponse(events(), media_type="text/event-stream")
 
-    @app.get("/", response_class=HTMLResponse)
-    def page() -> str:
+    def _page(request: Request, ticket: str | None, render) -> Any:
+        if ticket is not None:
+            try:
+                who = signing.read_ticket(secret, ticket)
+            except ValueError as e:
+                raise HTTPException(
+                    401, f"{e}: open it again from {guard.app_url}/controller"
+                ) from None
+            # The ticket leaves the address bar at once; the cookie carries the login.
+            resp = RedirectResponse(request.url.path, status_code=303)
+            resp.set_cookie(
+                LOGIN_COOKIE, signing.cookie_value(secret, who), max_age=LOGIN_MAX_AGE_S,
+                httponly=True, samesite="strict", secure=request.url.scheme == "https",
+            )  # fmt: skip
+            return resp
+        if guard.login(request) is None:
+            return HTMLResponse(
+                "<!doctype html><title>Controller: log in</title><h1>Log in first</h1>"
+                f'<p>Open the controller from the web app: <a href="{guard.app_url}/controller">'
+                f"{guard.app_url}/controller</a>.</p>",
+                status_code=401,
+            )
+        return HTMLResponse(render())
+
+    def _live_html() -> str:
         html = (ROOT / "templates" / "controller.html").read_text()
         js = (ROOT / "static" / "controller.js").read_text()
         return html.replace("/*CONTROLLER_JS*/", js)
 
+    @app.get("/", response_class=HTMLResponse)
+    def page(request: Request, ticket: str | None = None) -> Any:
+        return _page(request, ticket, _live_html)
+
     @app.get("/camera", response_class=HTMLResponse)
-    def camera_page() -> str:
-        return browser_camera.camera_page()
+    def camera_page(request: Request, ticket: str | None = None) -> Any:
+        return _page(request, ticket, browser_camera.camera_page)
 
     @app.websocket("/camera/ws")
     async def camera_ws(websocket: WebSocket) -> None:
+        raw = websocket.cookies.get(LOGIN_COOKIE)
+        if not raw or signing.read_cookie(secret, raw, LOGIN_MAX_AGE_S) is None:
+            # Poses move the robot: only a logged-in camera page sends them (and
+            # browser_camera refuses a foreign Origin).
+            await websocket.close(code=4401)
+            return
         await browser_camera.serve_websocket(websocket, controller.browser_camera)
 
     return app
@@ -430,7 +563,9 @@ def main(argv: list[str] | None = None) -> int:
         browser_period_s=args.browser_period,
     )  # fmt: skip
     try:
-        uvicorn.run(create_app(controller), host=args.host, port=args.port, log_level="warning")
+        settings = get_settings()
+        app = create_app(controller, settings.secret_key, settings.public_url)
+        uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
     finally:
         controller.close()
         db.dispose()

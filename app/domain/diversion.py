@@ -81,11 +81,13 @@ import abc
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
+from app.domain.robots import pepper
 from app.domain.segmentation import (
+    Segmentation,
     SegmentationParams,
     path_speed,
     robot_hand_in_base_frame,
@@ -126,7 +128,7 @@ class DiversionParams:
     # moving; small wizard adjustments near home do not trigger it.
     robot_onset_distance: float = 0.05
     # RBF-3: joints offset to move the fist (indices in the action order) and the solver.
-    offset_joints: tuple[int, ...] = (0, 3)
+    offset_joints: tuple[int, ...] = (pepper.R_SHOULDER_PITCH, pepper.R_ELBOW_ROLL)
     ik_iterations: int = 12
     ik_tolerance: float = 1e-4  # m
     ik_epsilon: float = 1e-5  # rad, finite-difference step
@@ -158,7 +160,8 @@ class DiversionParams:
 
 
 def clamp_joints(q: np.ndarray) -> np.ndarray:
-    return np.clip(q, _LOWER, _UPPER)
+    clamped: np.ndarray = np.clip(q, _LOWER, _UPPER)
+    return clamped
 
 
 class Diversion(abc.ABC):
@@ -218,10 +221,10 @@ class Diversion(abc.ABC):
                 **self.events}  # fmt: skip
 
     # -- shared online estimates ---------------------------------------------------------------
-    def _robot_seg(self):
+    def _robot_seg(self) -> Segmentation:
         return segment(np.asarray(self._hand), self.params.features.robot)
 
-    def _human_seg(self):
+    def _human_seg(self) -> Segmentation | None:
         """The human stream's segmentation so far (indices from ``self._human_start``)."""
         if len(self._human) < 2:
             return None
@@ -275,7 +278,8 @@ class _HoldThenDelay(Diversion):
             human = self._human_event()
             p = self.params
             if human is not None:
-                phi = self.robot_event - human
+                # robot_event is set with the trigger, above.
+                phi = cast(int, self.robot_event) - human
                 wanted = self._hold_for(_round_half_up(self.r * abs(phi)), held)
                 self.delay = max(wanted, held)
                 self.events.update(
@@ -316,7 +320,7 @@ class _HoldThenDelay(Diversion):
             return 0
         h = np.asarray(self._hand)
         base = self._event_of(h)
-        k = self.trigger
+        k = cast(int, self.trigger)  # a hold is sized only once triggered
         best: tuple[tuple[int, int], int, int] | None = None
         first = max(1, held)
         for d in ([0] if held == 0 else []) + list(range(first, first + shift + 4)):
@@ -339,7 +343,7 @@ class _HoldThenDelay(Diversion):
 
     def _lag(self) -> int:
         """How far behind the performer the puppet replays once the hold is over."""
-        return self.delay
+        return cast(int, self.delay)  # called only once the delay is sized
 
 
 def hand_poses(hand: HandFn, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -348,17 +352,21 @@ def hand_poses(hand: HandFn, joints: np.ndarray) -> tuple[np.ndarray, np.ndarray
     Vectorised where ``hand`` is (the kinematic model is), else called row by row.
     """
     q = np.asarray(joints, dtype=np.float64)
+    pos: np.ndarray | None
+    ori: np.ndarray | None
     try:
         pos, ori = (np.asarray(x, dtype=np.float64) for x in hand(q))
     except (ValueError, IndexError, TypeError):
         pos = ori = None
-    if pos is not None and pos.shape == ori.shape == (len(q), 3):
+    if pos is not None and ori is not None and pos.shape == ori.shape == (len(q), 3):
         return pos, ori
     rows = [hand(row) for row in q]
     return np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
 
 
-def robot_stream_arrays(joints: np.ndarray, human_hand: np.ndarray, hand: HandFn) -> dict:
+def robot_stream_arrays(
+    joints: np.ndarray, human_hand: np.ndarray, hand: HandFn
+) -> dict[str, np.ndarray]:
     """The arrays an RBF is computed from, for a robot joint stream with its forward kinematics."""
     q = np.asarray(joints, dtype=np.float64)
     pos, ori = hand_poses(hand, q)
@@ -435,14 +443,15 @@ class DelayReach(_HoldThenDelay):
         if self.caught_up_lag is not None:
             return self.caught_up_lag
         seg = self._robot_seg()
+        delay = cast(int, self.delay)  # called only once the delay is sized
         # Only once the puppet has shown a hold of its own (min_hold_steps replayed hold steps),
         # or a short performer hold would vanish from the puppet's stream.
-        shown = self.t - self.delay - (seg.hold_start if seg.hold_start is not None else self.t)
+        shown = self.t - delay - (seg.hold_start if seg.hold_start is not None else self.t)
         if seg.hold_start is not None and shown >= self.params.features.robot.min_hold_steps:
             self.caught_up_lag = 0 if seg.hold_end is None else self.t - (seg.hold_end - 1)
             self.events.update(caught_up_step=self.t, withdraw_lag_steps=self.caught_up_lag)
             return self.caught_up_lag
-        return self.delay
+        return delay
 
 
 class DelayWithdraw(_HoldThenDelay):
@@ -538,7 +547,7 @@ class SlowReach(Diversion):
             return self._perf[self.t - self.lag]
         return self._interp(self.s)
 
-    def _replan(self, seg) -> None:
+    def _replan(self, seg: Segmentation) -> None:
         """Once the performer's reach is complete, time the rest of the puppet's to hit r.
 
         The performer's reach speed v_nor is known now, and so is the puppet's stream so far.
@@ -550,14 +559,16 @@ class SlowReach(Diversion):
         (1 − r) v_nor.
         """
         p = self.params.features
+        # The caller replans only once both are known.
+        reach_start, hold_start = cast(int, seg.reach_start), cast(int, seg.hold_start)
         v_nor = path_speed(
-            seg.smoothed, seg.reach_start, seg.hold_start, p.step_period, p.robot.jitter_floor
+            seg.smoothed, reach_start, hold_start, p.step_period, p.robot.jitter_floor
         )
         target = (1.0 - self.r) * v_nor
-        s0, s_end = self.s, float(seg.hold_start)
+        s0, s_end = self.s, float(hold_start)
         perf = np.asarray(self._perf)
         past = np.asarray(self._out_hand)
-        hold = np.repeat(np.asarray(self._hand)[seg.hold_start : seg.hold_start + 1],
+        hold = np.repeat(np.asarray(self._hand)[hold_start : hold_start + 1],
                          p.robot.min_hold_steps + 2, axis=0)  # fmt: skip
         best: tuple[float, int, float] | None = None
         longest = int(math.ceil(2.0 * max(s_end - s0, 0.0) / self.rate)) + 3
@@ -601,7 +612,8 @@ class OffsetPosition(Diversion):
         """A hand position in the frame RBF-3 compares it in (home = step 0)."""
         track = np.stack([self._hand[0], pos])
         ori = np.stack([self._ori[0], self._ori[0]])
-        return robot_hand_in_base_frame(track, ori, self.params.features.anchor, 0)[1]
+        based: np.ndarray = robot_hand_in_base_frame(track, ori, self.params.features.anchor, 0)[1]
+        return based
 
     def _human_reference(self) -> np.ndarray:
         """Where the human fist is offered: RBF-3 compares the robot's hold position with the
@@ -609,7 +621,8 @@ class OffsetPosition(Diversion):
         before it, the current position."""
         seg = self._human_seg()
         if seg is not None and seg.has_hold:
-            return np.asarray(self._human)[seg.hold_steps()].mean(axis=0)
+            mean: np.ndarray = np.asarray(self._human)[seg.hold_steps()].mean(axis=0)
+            return mean
         return self._human[-1]
 
     def _distance(self, q: np.ndarray, human: np.ndarray) -> float:

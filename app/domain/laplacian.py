@@ -42,7 +42,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 
@@ -71,11 +71,13 @@ def _scale(X: np.ndarray, scaling: str) -> np.ndarray:
     centred = X - X.mean(axis=0)
     if scaling == "zscore":
         spread = X.std(axis=0)
-        return np.divide(centred, spread, out=np.zeros_like(X), where=spread > 0)
+        scaled: np.ndarray = np.divide(centred, spread, out=np.zeros_like(X), where=spread > 0)
+        return scaled
     if scaling == "minmax":
         lo = X.min(axis=0)
         spread = X.max(axis=0) - lo
-        return np.divide(X - lo, spread, out=np.zeros_like(X), where=spread > 0)
+        ranged: np.ndarray = np.divide(X - lo, spread, out=np.zeros_like(X), where=spread > 0)
+        return ranged
     raise ValueError(f"scaling must be 'zscore', 'minmax' or 'none', not {scaling!r}")
 
 
@@ -133,7 +135,7 @@ def laplacian_score(
     notes: list[str] = []
     undefined = ~np.isfinite(arr)
     dropped_rows: list[int] = []
-    usable = np.ones(p, dtype=bool)
+    usable: np.ndarray = np.ones(p, dtype=bool)
     if undefined.any():
         if nan_policy == "raise":
             bad = sorted({int(i) for i in np.nonzero(undefined)[0]})
@@ -144,7 +146,7 @@ def laplacian_score(
             arr = arr[~row_bad]
             notes.append(f"dropped {len(dropped_rows)} row(s) with undefined values")
         elif nan_policy == "drop_features":
-            usable = ~undefined.any(axis=0)
+            usable = cast(np.ndarray, ~undefined.any(axis=0))  # (p, m) -> (m,)
             for j in np.nonzero(~usable)[0]:
                 notes.append(f"{names[j]}: undefined on some rows, score undefined")
         else:
@@ -228,7 +230,8 @@ def _finish(
     notes: list[str],
 ) -> LaplacianResult:
     defined = [nm for nm in names if scores[nm] is not None]
-    ranking = sorted(defined, key=lambda nm: scores[nm])  # stable: ties keep input order
+    # stable: ties keep input order; every score in ``defined`` is a float
+    ranking = sorted(defined, key=lambda nm: cast(float, scores[nm]))
     ranking += [nm for nm in names if scores[nm] is None]
     return LaplacianResult(names, scores, ranking, settings, n, dropped_rows, notes)
 

@@ -8,6 +8,7 @@ most likely to want. A lab adds a block by adding an entry to BLOCKS.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -31,7 +32,7 @@ class Block:
     # a participant answered.
     version: str = "1"
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 

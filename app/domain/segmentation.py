@@ -289,9 +289,13 @@ def smooth(positions: np.ndarray, method: str, window: int) -> np.ndarray:
     p = np.asarray(positions, dtype=np.float64)
     if method == "none" or window == 1:
         return p.copy()
+    # scipy.ndimage is untyped: its filters return the filtered array.
+    out: np.ndarray
     if method == "median":
-        return median_filter(p, size=(window, 1), mode="mirror")
-    return uniform_filter1d(p, size=window, axis=0, mode="mirror")
+        out = median_filter(p, size=(window, 1), mode="mirror")
+    else:
+        out = uniform_filter1d(p, size=window, axis=0, mode="mirror")
+    return out
 
 
 def step_speed(positions: np.ndarray) -> np.ndarray:
@@ -299,7 +303,8 @@ def step_speed(positions: np.ndarray) -> np.ndarray:
     p = np.asarray(positions, dtype=np.float64)
     if len(p) < 2:
         return np.zeros(len(p))
-    return np.linalg.norm(np.gradient(p, axis=0), axis=1)
+    speed: np.ndarray = np.linalg.norm(np.gradient(p, axis=0), axis=1)
+    return speed
 
 
 def still_steps(smoothed: np.ndarray, rest: np.ndarray, params: SegmentationParams) -> np.ndarray:
@@ -511,4 +516,5 @@ def robot_hand_in_base_frame(
     out[:, 0] = c * d[:, 0] - s * d[:, 1]
     out[:, 1] = s * d[:, 0] + c * d[:, 1]
     out[:, 2] = d[:, 2]
-    return out + np.asarray(anchor, dtype=np.float64)
+    corrected: np.ndarray = out + np.asarray(anchor, dtype=np.float64)
+    return corrected

@@ -20,13 +20,14 @@ import itertools
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal, cast
 
 import numpy as np
 
 from app.domain import stats
 from app.domain.features import normalise
-from app.domain.laplacian import laplacian_score, select_representative
+from app.domain.laplacian import TRule, laplacian_score, select_representative
+from app.domain.tasks import FISTBUMP
 
 ROBUST = 0.9
 
@@ -35,7 +36,8 @@ HBF_GRID: dict[str, tuple[Any, ...]] = {
     "k": (3, 5, 7, 10, "complete"),
     "t": ("mean_edge_sq", "median_edge_sq", 1.0),
     "censored": ("bound", "undefined"),
-    "step_period": (0.05, 0.1),
+    # The nominal period, and a longer one: the true period is unknown (DATA-FORMAT.md §2).
+    "step_period": (FISTBUMP.step_period, 0.1),
 }
 RBF_GRID: dict[str, tuple[Any, ...]] = {
     "thresholds": (0.5, 1.0, 1.5),
@@ -50,7 +52,7 @@ class HbfDefault:
     k: int | str = 5
     t: float | str = "mean_edge_sq"
     censored: str = "bound"
-    step_period: float = 0.05
+    step_period: float = FISTBUMP.step_period
     selection: str = "largest_gap"
     n_rep: int | None = None
     missing: str = "drop_rows"
@@ -88,13 +90,15 @@ def hbf_grid(
             X = _impute(X)
         n_rows = int((~np.isnan(X).any(axis=1)).sum())
         k = max(1, n_rows - 1) if c["k"] == "complete" else int(c["k"])
-        t_rule = c["t"] if isinstance(c["t"], str) else "mean_edge_sq"
+        # A string t is a rule name (laplacian_score checks it).
+        t_rule = cast(TRule, c["t"]) if isinstance(c["t"], str) else "mean_edge_sq"
         t_fixed = None if isinstance(c["t"], str) else float(c["t"])
         res = laplacian_score(
             X, k=k, t=t_fixed, scaling=c["scaling"], feature_names=list(names),
             nan_policy="drop_rows", t_rule=t_rule,
         )  # fmt: skip
-        sel = select_representative(res.scores, n_rep=d.n_rep, method=d.selection)  # type: ignore[arg-type]
+        method = cast(Literal["fixed", "largest_gap"], d.selection)  # checked by the callee
+        sel = select_representative(res.scores, n_rep=d.n_rep, method=method)
         outcomes.append((c, tuple(sel.selected), tuple(res.ranking)))
     default_combo = {"scaling": d.scaling, "k": d.k, "t": d.t, "censored": d.censored,
                      "step_period": d.step_period}  # fmt: skip

@@ -50,7 +50,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from types import MappingProxyType
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 from app.domain.counterbalance import STREAM_FACTORS, STREAM_MODES, mode_order_for, order_indices
 from app.domain.diversion import DIVERSIONS
@@ -299,7 +299,7 @@ def _hbf_sections(
 
 def _rbf_sections(config: StudyConfig, task: Task, participant_index: int) -> list[PlannedSection]:
     blocks = _rbf_blocks(config, participant_index)
-    sections = []
+    sections: list[PlannedSection] = []
     for block, (rbf_id, modes) in enumerate(blocks, start=1):
         rbf = task.feature(rbf_id)
         for run, mode in enumerate(modes, start=1):
@@ -587,7 +587,7 @@ def progress(plan: SessionPlan, facts: SessionFacts) -> dict[str, Any]:
     """Finished / total trials and each section's status ("done" | "current" | "pending")."""
     step = next_step(plan, facts)
     current = step.trial.section_position if step.trial else step.section_position
-    sections = []
+    sections: list[dict[str, Any]] = []
     for s in plan.sections:
         finished = [trial_finished(t, facts.trial(t.key)) for t in s.trials]
         skipped = sum(facts.trial(t.key).skipped is not None for t in s.trials)
@@ -679,7 +679,8 @@ def _where(step: Step) -> str:
 
 
 # One validator per action: each raises FlowError when the action is refused now and returns
-# False when it is allowed but already recorded (a retried request stores nothing).
+# False when it is allowed but already recorded (a retried request stores nothing). The fields
+# its kind needs are set (validate checks _REQUIRED first), hence the casts of episode_id.
 Validator = Callable[[SessionPlan, SessionFacts, Action, Step], bool]
 
 
@@ -687,7 +688,7 @@ def _closed(facts: SessionFacts) -> bool:
     return facts.status in ("completed", "ended_early")
 
 
-def _v_consent(plan, facts, action, step) -> bool:
+def _v_consent(plan: SessionPlan, facts: SessionFacts, action: Action, step: Step) -> bool:
     if facts.consented:
         return False
     if _closed(facts):
@@ -695,7 +696,7 @@ def _v_consent(plan, facts, action, step) -> bool:
     return True
 
 
-def _v_pause(plan, facts, action, step) -> bool:
+def _v_pause(plan: SessionPlan, facts: SessionFacts, action: Action, step: Step) -> bool:
     if facts.status == "paused":
         return False
     if _closed(facts) or step.kind == "done":
@@ -703,7 +704,7 @@ def _v_pause(plan, facts, action, step) -> bool:
     return True
 
 
-def _v_resume(plan, facts, action, step) -> bool:
+def _v_resume(plan: SessionPlan, facts: SessionFacts, action: Action, step: Step) -> bool:
     if facts.status != "paused":
         if _closed(facts):
             raise FlowError(f"nothing to resume: {_blocked(step)}")
@@ -711,7 +712,7 @@ def _v_resume(plan, facts, action, step) -> bool:
     return True
 
 
-def _v_end_early(plan, facts, action, step) -> bool:
+def _v_end_early(plan: SessionPlan, facts: SessionFacts, action: Action, step: Step) -> bool:
     if facts.status == "ended_early":
         return False
     if facts.status == "completed":
@@ -719,7 +720,7 @@ def _v_end_early(plan, facts, action, step) -> bool:
     return True
 
 
-def _v_finish(plan, facts, action, step) -> bool:
+def _v_finish(plan: SessionPlan, facts: SessionFacts, action: Action, step: Step) -> bool:
     if facts.status == "completed":
         return False
     if step.kind != "done":
@@ -727,10 +728,10 @@ def _v_finish(plan, facts, action, step) -> bool:
     return True
 
 
-def _v_episode_recorded(plan, facts, action, step) -> bool:
+def _v_episode_recorded(plan: SessionPlan, facts: SessionFacts, action: Action, step: Step) -> bool:
     # A report of a recording that happened: kept while paused, since refusing it would lose
     # data; a resent report of a stored episode changes nothing.
-    owner = facts.episode_ids().get(int(action.episode_id))
+    owner = facts.episode_ids().get(int(cast(int, action.episode_id)))
     if owner is not None:
         if owner != action.trial:
             raise FlowError(f"episode {action.episode_id} is stored for trial {owner}")
@@ -745,8 +746,8 @@ def _v_episode_recorded(plan, facts, action, step) -> bool:
     return True
 
 
-def _v_rate(plan, facts, action, step) -> bool:
-    owner = facts.episode_ids().get(int(action.episode_id))
+def _v_rate(plan: SessionPlan, facts: SessionFacts, action: Action, step: Step) -> bool:
+    owner = facts.episode_ids().get(int(cast(int, action.episode_id)))
     if owner is not None and action.episode_id in facts.trial(owner).rated:
         return False
     if step.kind != "rating":
@@ -759,7 +760,9 @@ def _v_rate(plan, facts, action, step) -> bool:
     return True
 
 
-def _v_continue_after_break(plan, facts, action, step) -> bool:
+def _v_continue_after_break(
+    plan: SessionPlan, facts: SessionFacts, action: Action, step: Step
+) -> bool:
     if action.section_position in facts.breaks_taken:
         return False
     if step.kind != "break":
@@ -771,7 +774,7 @@ def _v_continue_after_break(plan, facts, action, step) -> bool:
     return True
 
 
-def _v_start_recording(plan, facts, action, step) -> bool:
+def _v_start_recording(plan: SessionPlan, facts: SessionFacts, action: Action, step: Step) -> bool:
     if step.kind not in ("instructions", "record"):
         raise FlowError(f"cannot start recording: {_blocked(step)}")
     assert step.trial is not None
@@ -780,7 +783,7 @@ def _v_start_recording(plan, facts, action, step) -> bool:
     return True
 
 
-def _v_skip(plan, facts, action, step) -> bool:
+def _v_skip(plan: SessionPlan, facts: SessionFacts, action: Action, step: Step) -> bool:
     if step.kind not in ("instructions", "record", "rating"):
         raise FlowError(f"nothing to skip: {_blocked(step)}")
     assert step.trial is not None
@@ -789,7 +792,7 @@ def _v_skip(plan, facts, action, step) -> bool:
     return True
 
 
-def _v_redo(plan, facts, action, step) -> bool:
+def _v_redo(plan: SessionPlan, facts: SessionFacts, action: Action, step: Step) -> bool:
     if step.kind in ("paused", "consent", "ended"):
         raise FlowError(f"cannot redo: {_blocked(step)}")
     target = redo_target(plan, facts)
@@ -803,8 +806,8 @@ def _v_redo(plan, facts, action, step) -> bool:
     return True
 
 
-def _v_open_rating(plan, facts, action, step) -> bool:
-    eid = int(action.episode_id)
+def _v_open_rating(plan: SessionPlan, facts: SessionFacts, action: Action, step: Step) -> bool:
+    eid = int(cast(int, action.episode_id))
     owner = facts.episode_ids().get(eid)
     if owner is None:
         raise FlowError(f"episode {eid} does not belong to this session")
@@ -817,13 +820,17 @@ def _v_open_rating(plan, facts, action, step) -> bool:
     return True
 
 
-def _v_open_questionnaire(plan, facts, action, step) -> bool:
+def _v_open_questionnaire(
+    plan: SessionPlan, facts: SessionFacts, action: Action, step: Step
+) -> bool:
     if not action.blocks:
         raise FlowError("open_questionnaire needs the blocks to show")
     return facts.open_questionnaire != tuple(action.blocks)
 
 
-def _v_close_questionnaire(plan, facts, action, step) -> bool:
+def _v_close_questionnaire(
+    plan: SessionPlan, facts: SessionFacts, action: Action, step: Step
+) -> bool:
     return bool(facts.open_questionnaire)
 
 

@@ -50,7 +50,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Hashable, Mapping, Sequence
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 from scipy import optimize, stats
@@ -111,7 +111,8 @@ def holm(pvalues: Mapping[str, float | None]) -> dict[str, float | None]:
     adjusted values are monotone in the raw ones. None/NaN stays None and does not count in m.
     Equal raw p values get equal adjusted values.
     """
-    defined = [(k, float(p)) for k, p in pvalues.items() if not _undefined(p)]
+    # _undefined(p) is False only for a finite number, never for None.
+    defined = [(k, float(cast(float, p))) for k, p in pvalues.items() if not _undefined(p)]
     for k, p in defined:
         if not 0.0 <= p <= 1.0:
             raise ValueError(f"p value for {k!r} is outside [0, 1]: {p}")
@@ -564,7 +565,8 @@ def paired_test(
             pw["achieved_power"] = paired_t_power(abs(dz["value"]), n_req, alpha)
     result["power"] = pw
     result["notes"] = notes
-    return _clean(result)
+    cleaned: dict[str, Any] = _clean(result)
+    return cleaned
 
 
 def _clean(obj: Any) -> Any:

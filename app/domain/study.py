@@ -11,6 +11,8 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from app.domain.tasks import FISTBUMP
+
 StudyKind = Literal["hbf_collection", "rbf_interpretation", "evaluation"]
 
 _CONDITION = re.compile(
@@ -28,13 +30,16 @@ class StudyConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    task: str = "fistbump"
-    candidate_hbfs: list[str] = Field(default_factory=lambda: ["HBF-1", "HBF-2", "HBF-3", "HBF-4"])
-    candidate_rbfs: list[str] = Field(default_factory=lambda: [f"RBF-{k}" for k in range(1, 7)])
+    # The defaults are the built-in task's own declaration (app.domain.tasks.fistbump).
+    task: str = FISTBUMP.name
+    candidate_hbfs: list[str] = Field(default_factory=lambda: [f.id for f in FISTBUMP.hbfs])
+    candidate_rbfs: list[str] = Field(default_factory=lambda: [f.id for f in FISTBUMP.rbfs])
     r_div: float = Field(0.5, gt=0, le=10, description="divergence ratio |φ_nor − φ_div| / |φ_nor|")
-    steps: int = Field(60, ge=2, le=10000, description="T, steps per episode")
-    window: int = Field(10, ge=1, le=1000, description="w, pose steps in a BC state")
-    step_period: float = Field(0.05, gt=0, le=10, description="seconds per step (nominal)")
+    steps: int = Field(FISTBUMP.steps, ge=2, le=10000, description="T, steps per episode")
+    window: int = Field(FISTBUMP.window, ge=1, le=1000, description="w, pose steps in a BC state")
+    step_period: float = Field(
+        FISTBUMP.step_period, gt=0, le=10, description="seconds per step (nominal)"
+    )
     master_seed: int = Field(0, ge=0, description="seeds every counterbalanced order")
     order_design: Literal["random", "latin", "williams", "published"] = "williams"
     # Order lists as published (one row per planned participant), when imported.

@@ -356,7 +356,7 @@ def hbf_sensitivity(
         k=settings.k if settings.k in sensitivity.HBF_GRID["k"] else settings.k,
         t="mean_edge_sq" if settings.t is None else settings.t,
         censored=settings.censored,
-        step_period=getattr(params, "step_period", 0.05),
+        step_period=getattr(params, "step_period", task.step_period),
         selection=settings.selection,
         n_rep=settings.n_rep,
         missing=settings.hbf_missing,

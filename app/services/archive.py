@@ -31,12 +31,16 @@ from __future__ import annotations
 
 import io
 import lzma
+import os
 import re
+import shutil
 import stat
 import tarfile
+import tempfile
 import zipfile
 import zlib
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import BinaryIO
@@ -300,3 +304,44 @@ def extract_published(fileobj: BinaryIO, dest: Path, limits: Limits = Limits()) 
     """Extract safely and return the folder that holds the published layout."""
     extract(fileobj, dest, limits)
     return find_data_root(dest)
+
+
+WORK_PREFIX = "pofw-import-"
+
+
+@contextmanager
+def work_dir(parent: Path) -> Iterator[Path]:
+    """A folder for one upload's extraction, named after this process so that a later start
+    can tell which ones a killed process left behind (``clean_stale_work_dirs``)."""
+    parent.mkdir(parents=True, exist_ok=True)
+    path = Path(tempfile.mkdtemp(prefix=f"{WORK_PREFIX}{os.getpid()}-", dir=parent))
+    try:
+        yield path
+    finally:
+        shutil.rmtree(path, ignore_errors=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def clean_stale_work_dirs(parent: Path) -> list[Path]:
+    """Remove the extraction folders of processes that are gone (a kill -9 mid-upload), and
+    those of the older, unnamed layout; a live process's folder (another server sharing the
+    data folder) stays."""
+    removed = []
+    if not parent.is_dir():
+        return removed
+    for path in parent.glob(f"{WORK_PREFIX}*"):
+        pid_part = path.name[len(WORK_PREFIX) :].split("-", 1)[0]
+        if pid_part.isdigit() and _alive(int(pid_part)) and int(pid_part) != 0:
+            continue
+        shutil.rmtree(path, ignore_errors=True)
+        removed.append(path)
+    return removed

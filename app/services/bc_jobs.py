@@ -22,9 +22,8 @@ from typing import Any
 import numpy as np
 from sqlalchemy import select
 
-from app.bc import store
+from app.bc import evaluate, store
 from app.config import ROOT, get_settings
-from app.domain import stats
 from app.domain.tasks import get_task
 from app.services.analyses import AnalysisSettings, LoadedEpisode, hbf_selection, load_study
 from app.storage import audit
@@ -246,42 +245,26 @@ def wizard_of_oz_episodes(
     return [e for e in data.episodes if e.info.condition == "wizard_of_oz"]
 
 
-def imitation_error_table(policy, episodes: Sequence[LoadedEpisode]) -> dict[str, float]:
-    """Mean e_imit per participant, e_imit = (1/T) Σ_t ‖π(s_t) − a_t‖ on their WoZ runs."""
-    from app.bc.evaluate import episode_imitation_error
+# Scoring and comparing models is app.bc.evaluate (the pipeline the tests check); results here
+# name a participant by its label (the published subject number where there is one).
+def _participant(episode: LoadedEpisode) -> str:
+    return episode.label
 
-    by: dict[str, list[float]] = {}
-    for e in episodes:
-        err, _ = episode_imitation_error(policy, e.arrays)
-        by.setdefault(e.label, []).append(err)
-    return {k: float(np.mean(v)) for k, v in by.items()}
+
+summarise = evaluate.summarise
+
+
+def imitation_error_table(policy: Any, episodes: Sequence[LoadedEpisode]) -> dict[Any, float]:
+    """Mean e_imit per participant, e_imit = (1/T) Σ_t ‖π(s_t) − a_t‖ on their WoZ runs."""
+    return evaluate.evaluate_policies([policy], episodes, participant=_participant).per_model[0]
 
 
 def compare(
-    per_a: dict[str, float], per_b: dict[str, float], labels=("natural", "guided")
+    per_a: dict[Any, float],
+    per_b: dict[Any, float],
+    labels: tuple[str, str] = ("natural", "guided"),
 ) -> dict[str, Any]:
-    who = sorted(set(per_a) & set(per_b), key=lambda w: (len(w), w))
-    full = stats.paired_test(
-        [per_a[w] for w in who], [per_b[w] for w in who], ids=who, labels=labels
-    )
-    tt = full.get("t_test") or {}
-    return {
-        "t": tt.get("t"),
-        "df": full.get("df"),
-        "p": tt.get("p"),
-        "d_z": (full.get("effect_sizes") or {}).get("d_z", {}).get("value"),
-        "n": full.get("n"),
-        "full": full,
-    }
-
-
-def summarise(per: dict[str, float]) -> dict[str, Any]:
-    v = np.asarray(list(per.values()), float)
-    return {
-        "e_imit_mean": float(v.mean()) if len(v) else None,
-        "e_imit_sd": float(v.std(ddof=1)) if len(v) > 1 else None,
-        "per_participant": per,
-    }
+    return evaluate.compare_errors(per_a, per_b, labels).test.to_dict()
 
 
 def evaluate_models(
@@ -289,15 +272,20 @@ def evaluate_models(
 ) -> dict[str, Any]:
     episodes = wizard_of_oz_episodes(db, AnalysisSettings(exclude_flags=tuple(exclude_flags)))
     out: dict[str, Any] = {"models": {}, "n_test_episodes": len(episodes)}
-    tables = []
-    for mid in model_ids:
-        per = imitation_error_table(load_model(db, mid), episodes)
-        tables.append(per)
-        out["models"][str(mid)] = summarise(per)
-    if len(tables) == 2:
-        out["test"] = compare(
-            tables[0], tables[1], labels=(f"model {model_ids[0]}", f"model {model_ids[1]}")
+    if not model_ids:
+        return out
+    policies = [load_model(db, mid) for mid in model_ids]
+    labels = (f"model {model_ids[0]}", f"model {model_ids[-1]}")
+    try:
+        ev = evaluate.evaluate_policies(
+            policies, episodes, exclude_flags, participant=_participant, labels=labels
         )
+    except ValueError as e:  # models trained on different labels
+        raise BCError(str(e)) from None
+    for mid, per in zip(model_ids, ev.per_model, strict=True):
+        out["models"][str(mid)] = summarise(per)
+    if ev.comparison is not None:
+        out["test"] = ev.comparison.test.to_dict()
     return out
 
 
@@ -319,8 +307,11 @@ def reproduce_hook(epochs: int = 500, seeds: Sequence[int] = (0,)):
         per: dict[str, list[dict[str, float]]] = {d: [] for d in DATASETS}
         with db.read() as s:
             rows = [s.get(BCModel, i) for i in ids]
-        for row in rows:
-            per[row.dataset].append(imitation_error_table(load_policy(row.path), episodes))
+        policies = [load_policy(row.path) for row in rows]
+        # The seed-averaged natural and guided errors are compared: same labels for all.
+        evaluate.common_label_offset(policies)
+        for row, policy in zip(rows, policies, strict=True):
+            per[row.dataset].append(imitation_error_table(policy, episodes))
         avg = {
             d: {w: float(np.mean([t[w] for t in tables])) for w in tables[0]}
             for d, tables in per.items()

@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 
 from app.domain import published as fmt
 from app.domain.study import StudyConfig, episode_hash
+from app.domain.tasks import FISTBUMP
 from app.services.published_reader import PublishedDataset, PublishedEpisode, read_published
 from app.storage import audit
 from app.storage.db import Database
@@ -89,7 +90,7 @@ def import_dataset(db: Database, data: PublishedDataset, actor: str = "cli") -> 
                 study = Study(
                     name=name,
                     kind=kind,
-                    task="fistbump",
+                    task=FISTBUMP.name,
                     config=_study_config(experiment, data).model_dump(),
                     source=source,
                 )
@@ -166,7 +167,7 @@ def _import_episode(s: Session, study: Study, experiment: str, ep: PublishedEpis
         trial_id=trial.id,
         study_id=study.id,
         n_steps=n,
-        step_period=0.05,
+        step_period=FISTBUMP.step_period,
         content_hash=digest,
         flags=list(ep.flags),
         source=f"{ep.folder}#{ep.index_in_file + 1}",

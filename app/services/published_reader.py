@@ -13,8 +13,9 @@ from pathlib import Path
 import numpy as np
 
 from app.domain import published as fmt
+from app.domain.tasks import FISTBUMP
 
-STEPS = 60
+STEPS = FISTBUMP.steps  # the published data set is the fist-bump task's
 N_FACTORS = 6
 # Subjects count from 1 and factors from 0, without leading zeros: "subject_01" beside
 # "subject_1" (or "subject_0", which would pick the last order row) is refused, not merged.

@@ -38,8 +38,9 @@ from app.storage.models import (
     Trial,
 )
 
-# Per tracked model: the columns whose content enters the digest.
-TRACKED: dict[type, tuple[str, ...]] = {
+# Per tracked model: the columns whose content enters the digest. (type[Any]: every tracked
+# model has ``__tablename__`` and an ``id`` column, which the declarative Base does not declare.)
+TRACKED: dict[type[Any], tuple[str, ...]] = {
     Study: ("name", "kind", "task", "config", "source"),
     Participant: ("code", "external_ref", "excluded", "excluded_reason"),
     StudySession: (

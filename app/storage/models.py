@@ -25,6 +25,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
+from app.domain.tasks import FISTBUMP
+
 
 def utcnow() -> datetime:
     return datetime.now(UTC)
@@ -43,7 +45,7 @@ class Study(Base):
     id: Mapped[int] = mapped_column(primary_key=True)
     name: Mapped[str] = mapped_column(String(200))
     kind: Mapped[str] = mapped_column(String(40))
-    task: Mapped[str] = mapped_column(String(40), default="fistbump")
+    task: Mapped[str] = mapped_column(String(40), default=FISTBUMP.name)
     config: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     # "published:<experiment folder>" for imported studies: makes a re-import find its study.
     source: Mapped[str | None] = mapped_column(String(200), unique=True)
@@ -136,7 +138,7 @@ class Episode(Base):
     # Denormalised for the list filters and exports.
     study_id: Mapped[int] = mapped_column(ForeignKey("study.id", ondelete="CASCADE"), index=True)
     n_steps: Mapped[int] = mapped_column(Integer, default=0)
-    step_period: Mapped[float] = mapped_column(Float, default=0.05)
+    step_period: Mapped[float] = mapped_column(Float, default=FISTBUMP.step_period)
     content_hash: Mapped[str | None] = mapped_column(String(64), index=True)
     incomplete: Mapped[bool] = mapped_column(Boolean, default=False)
     excluded: Mapped[bool] = mapped_column(Boolean, default=False)

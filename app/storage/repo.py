@@ -7,6 +7,7 @@ import re
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from datetime import datetime
+from typing import Any
 
 import numpy as np
 from sqlalchemy import Select, String, func, select, type_coerce
@@ -47,7 +48,7 @@ class EpisodeInfo:
     excluded_reason: str | None
     flags: list[str]
     source: str | None
-    mode_info: dict | None = None
+    mode_info: dict[str, Any] | None = None
     created_at: datetime | None = None
     ended_at: datetime | None = None
 
@@ -57,11 +58,11 @@ class EpisodeInfo:
         m = re.search(r"subject_(\d+)$", self.participant_ref or "")
         return int(m.group(1)) if m else None
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
-def episode_query() -> Select:
+def episode_query() -> Select[*tuple[Any, ...]]:
     return (
         select(
             Episode,
@@ -84,7 +85,7 @@ def episode_query() -> Select:
     )
 
 
-def _info(row) -> EpisodeInfo:
+def _info(row: Sequence[Any]) -> EpisodeInfo:
     ep = row[0]
     return EpisodeInfo(
         id=ep.id,
@@ -160,7 +161,7 @@ def load_step_arrays(
     driver may hand back decoded lists instead; both are handled.
     """
     cols = [type_coerce(getattr(Step, f), String) for f in fields]
-    rows: dict[int, list] = {eid: [] for eid in episode_ids}
+    rows: dict[int, list[Any]] = {eid: [] for eid in episode_ids}
     q = (
         select(Step.episode_id, Step.t, Step.timestamp, *cols)
         .where(Step.episode_id.in_(list(episode_ids)))
@@ -202,7 +203,7 @@ def iter_study_episodes(
             yield info, arrays[info.id]
 
 
-def study_counts(s: Session) -> list[dict]:
+def study_counts(s: Session) -> list[dict[str, Any]]:
     studies = list(s.scalars(select(Study).order_by(Study.id)))
     n_part = dict(
         s.execute(

@@ -6,11 +6,12 @@ import logging
 import secrets
 from urllib.parse import urlsplit
 
-from fastapi import APIRouter, Depends, Form, HTTPException, Request
-from fastapi.responses import HTMLResponse, RedirectResponse
+from fastapi import APIRouter, Form, HTTPException, Request
+from fastapi.responses import HTMLResponse, RedirectResponse, Response
 
-from app.storage import audit
+from app.services import accounts
 from app.web import auth
+from app.web.deps import DbDep, UserDep
 from app.web.pages import templates
 
 router = APIRouter(include_in_schema=False)
@@ -42,14 +43,16 @@ def login_form(request: Request, next: str = "/") -> HTMLResponse:
     return resp
 
 
-@router.post("/login")
+# A redirect on success, the form again (401) on a wrong password.
+@router.post("/login", response_class=HTMLResponse, response_model=None)
 def login(
     request: Request,
+    db: DbDep,
     username: str = Form(...),
     password: str = Form(...),
     login_csrf: str = Form(""),
     next: str = Form("/"),
-):
+) -> Response:
     cookie = request.cookies.get(LOGIN_CSRF, "")
     if not cookie or not secrets.compare_digest(cookie, login_csrf):
         raise HTTPException(403, "CSRF token missing or wrong: reload the login page")
@@ -57,12 +60,9 @@ def login(
     key = f"{request.client.host if request.client else '?'}|{username.lower()}"
     if limiter.blocked(key):
         raise HTTPException(429, "too many failed logins: wait 15 minutes")
-    db = request.app.state.db
-    user = auth.authenticate(db, username, password)
+    user = accounts.log_in(db, username, password)
     if user is None:
         limiter.failed(key)
-        with db.write() as s:
-            audit.record(s, username[:80] or "?", "login_failed", None)
         log.warning(
             "login failed for %r from %s",
             username[:80],
@@ -79,17 +79,15 @@ def login(
         return resp
     limiter.reset(key)
     value, csrf = auth.session_cookie(request.app.state.settings.secret_key, user)
-    resp = RedirectResponse(_safe_next(next), status_code=303)
-    auth.set_login_cookies(resp, request, value, csrf)
-    resp.delete_cookie(LOGIN_CSRF)
-    with db.write() as s:
-        audit.record(s, user.username, "login", f"user:{user.id}")
+    done = RedirectResponse(_safe_next(next), status_code=303)
+    auth.set_login_cookies(done, request, value, csrf)
+    done.delete_cookie(LOGIN_CSRF)
     log.info("login: %s (user %s)", user.username, user.id)
-    return resp
+    return done
 
 
-@router.post("/logout")
-def logout(request: Request, user: auth.CurrentUser = Depends(auth.require_user)):
+@router.post("/logout", response_class=RedirectResponse)
+def logout(user: UserDep) -> RedirectResponse:
     resp = RedirectResponse("/login", status_code=303)
     resp.delete_cookie(auth.COOKIE)
     resp.delete_cookie(auth.CSRF_COOKIE)

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, HTTPException, Request
-from pydantic import BaseModel, Field
-from sqlalchemy import select
+from typing import Any
 
-from app.storage.models import User
+from fastapi import APIRouter, Depends
+from pydantic import BaseModel, Field
+
+from app.services import accounts
 from app.web import auth
-from app.web.deps import get_db
+from app.web.deps import AdminDep, DbDep
 
 router = APIRouter(tags=["admin"], dependencies=[Depends(auth.require_admin)])
 
@@ -19,21 +20,29 @@ class NewUser(BaseModel):
     role: str = Field("experimenter", pattern="^(admin|experimenter)$")
 
 
-@router.get("/api/users")
-def users(request: Request) -> list[dict]:
-    with get_db(request).read() as s:
-        return [
-            {"id": u.id, "username": u.username, "role": u.role, "disabled": u.disabled}
-            for u in s.scalars(select(User).order_by(User.id))
-        ]
+class UserOut(BaseModel):
+    id: int
+    username: str
+    role: str
+    disabled: bool
 
 
-@router.post("/api/users", status_code=201)
-def add_user(request: Request, body: NewUser, user=Depends(auth.require_admin)) -> dict:
-    try:
-        uid = auth.create_user(
-            get_db(request), body.username, body.password, body.role, user.username
-        )
-    except auth.AuthError as e:
-        raise HTTPException(422, str(e)) from None
+class CreatedUser(BaseModel):
+    id: int
+    username: str
+    role: str
+
+
+@router.get("/api/users", response_model=list[UserOut])
+def users(db: DbDep) -> list[dict[str, Any]]:
+    return [
+        {"id": u.id, "username": u.username, "role": u.role, "disabled": u.disabled}
+        for u in accounts.list_users(db)
+    ]
+
+
+@router.post("/api/users", status_code=201, response_model=CreatedUser)
+def add_user(body: NewUser, db: DbDep, user: AdminDep) -> dict[str, Any]:
+    # accounts.AuthError is an Invalid: answered 422 with its message, like a bad body.
+    uid = accounts.create_user(db, body.username, body.password, body.role, user.username)
     return {"id": uid, "username": body.username, "role": body.role}

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import csv
 import io
+from collections.abc import Callable, Sequence
 from dataclasses import fields
 from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Depends, HTTPException, Query, Request
+from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import JSONResponse, Response, StreamingResponse
 from pydantic import BaseModel, Field
 from sqlalchemy.orm import Session
@@ -18,11 +19,11 @@ from app.services.outcomes import AnswerRow, RatingRow, answer_rows, rating_rows
 from app.services.ratings import list_ratings, submit_rating
 from app.storage import repo
 from app.storage.models import STEP_ARRAYS, Study
-from app.web.deps import get_db, read_session
-from app.web.errors import ErrorOut, ValidationErrorOut
+from app.web.deps import DbDep, ReadSessionDep, UserDep
+from app.web.errors import NOT_FOUND, ErrorOut, ValidationErrorOut
+from app.web.schemas import EpisodeOut, EpisodeSegmentation
 
 router = APIRouter(prefix="/api", tags=["api"])
-NOT_FOUND = {404: {"model": ErrorOut, "description": "not found"}}
 
 
 class StudyOut(BaseModel):
@@ -37,31 +38,7 @@ class StudyOut(BaseModel):
 
 
 class StudyDetail(StudyOut):
-    config: dict
-
-
-class EpisodeOut(BaseModel):
-    id: int
-    study_id: int
-    participant_code: str
-    session_id: int
-    section_position: int
-    condition: str
-    block: int | None
-    trial_position: int
-    n_steps: int
-    step_period: float
-    content_hash: str | None
-    incomplete: bool
-    excluded: bool
-    excluded_reason: str | None
-    flags: list[str]
-    source: str | None
-    mode_info: dict[str, Any] | None = Field(
-        None,
-        description="what the controller's mode chose (a diversion's sizes and prior); "
-        "null for imported episodes",
-    )
+    config: dict[str, Any]
 
 
 class EpisodePage(BaseModel):
@@ -72,6 +49,8 @@ class EpisodePage(BaseModel):
 
 
 class EpisodeDetail(EpisodeOut):
+    """An episode with its step arrays (``null`` where the recording has none)."""
+
     arrays: dict[str, list[list[float]] | None]
     t: list[int]
     timestamp: list[float] | None
@@ -110,17 +89,13 @@ class RatingOut(BaseModel):
     )
 
 
-def _episode_out(info: repo.EpisodeInfo) -> dict:
-    return {k: getattr(info, k) for k in EpisodeOut.model_fields}
-
-
 @router.get("/studies", response_model=list[StudyOut])
-def studies(s: Session = Depends(read_session)) -> list[dict]:
+def studies(s: ReadSessionDep) -> list[dict[str, Any]]:
     return repo.study_counts(s)
 
 
 @router.get("/studies/{study_id}", response_model=StudyDetail, responses=NOT_FOUND)
-def study(study_id: int, s: Session = Depends(read_session)) -> dict:
+def study(study_id: int, s: ReadSessionDep) -> dict[str, Any]:
     st = s.get(Study, study_id)
     if st is None:
         raise HTTPException(404, f"study {study_id} not found")
@@ -131,6 +106,7 @@ def study(study_id: int, s: Session = Depends(read_session)) -> dict:
 @router.get("/episodes", response_model=EpisodePage)
 def episodes(
     request: Request,
+    s: ReadSessionDep,
     study: int | None = Query(None, description="study id"),
     participant: str | None = Query(None, description="participant code"),
     condition: str | None = Query(
@@ -138,38 +114,40 @@ def episodes(
     ),
     page: int = Query(1, ge=1),
     page_size: int = Query(50, ge=1),
-    s: Session = Depends(read_session),
-) -> dict:
+) -> EpisodePage:
     limit = request.app.state.settings.page_size_max
     if page_size > limit:
         raise HTTPException(422, f"page_size: at most {limit}, got {page_size}")
     items, total = repo.list_episodes(
         s, study, participant, condition, offset=(page - 1) * page_size, limit=page_size
     )
-    return {
-        "items": [_episode_out(i) for i in items],
-        "total": total,
-        "page": page,
-        "page_size": page_size,
-    }
+    # EpisodeOut reads the repo's EpisodeInfo by attribute: one definition of an episode.
+    return EpisodePage(items=items, total=total, page=page, page_size=page_size)
 
 
 @router.get("/episodes/{episode_id}", response_model=EpisodeDetail, responses=NOT_FOUND)
-def episode(episode_id: int, s: Session = Depends(read_session)) -> dict:
+def episode(episode_id: int, s: ReadSessionDep) -> EpisodeDetail:
     info = repo.get_episode_info(s, episode_id)
     if info is None:
         raise HTTPException(404, f"episode {episode_id} not found")
     arrays = repo.episode_arrays(s, episode_id)
-    return {
-        **_episode_out(info),
-        "arrays": {k: None if arrays[k] is None else arrays[k].tolist() for k in STEP_ARRAYS},
-        "t": arrays["t"].tolist(),
-        "timestamp": None if arrays["timestamp"] is None else arrays["timestamp"].tolist(),
-    }
+    t, timestamp = arrays["t"], arrays["timestamp"]
+    return EpisodeDetail.model_validate(
+        {
+            **info.to_dict(),
+            "arrays": {k: None if (a := arrays[k]) is None else a.tolist() for k in STEP_ARRAYS},
+            "t": [] if t is None else t.tolist(),
+            "timestamp": None if timestamp is None else timestamp.tolist(),
+        }
+    )
 
 
-@router.get("/episodes/{episode_id}/segmentation", responses=NOT_FOUND)
-def episode_segmentation(episode_id: int, s: Session = Depends(read_session)) -> dict:
+@router.get(
+    "/episodes/{episode_id}/segmentation",
+    response_model=EpisodeSegmentation,
+    responses=NOT_FOUND,
+)
+def episode_segmentation(episode_id: int, s: ReadSessionDep) -> dict[str, Any]:
     """The episode page's segmentation, as JSON: each hand's phases and boundaries (with their
     state: observed, censored_start, censored_end, absent) and every HBF/RBF with its status."""
     from app.services.analyses import episode_segmentation as seg_of
@@ -178,14 +156,18 @@ def episode_segmentation(episode_id: int, s: Session = Depends(read_session)) ->
     if info is None:
         raise HTTPException(404, f"episode {episode_id} not found")
     study = s.get(Study, info.study_id)
-    return {"episode_id": episode_id, **seg_of(repo.episode_arrays(s, episode_id), study.task)}
+    task = study.task if study else "fistbump"
+    return {"episode_id": episode_id, **seg_of(repo.episode_arrays(s, episode_id), task)}
 
 
 @router.get(
     "/studies/{study_id}/export",
     response_class=StreamingResponse,
     responses={
-        200: {"content": {"application/zip": {}}, "description": "zip with manifest.json"},
+        200: {
+            "content": {"application/zip": {"schema": {"type": "string", "format": "binary"}}},
+            "description": "zip with manifest.json",
+        },
         **NOT_FOUND,
         403: {"model": ErrorOut, "description": "demographics asked for without the admin role"},
         422: {"model": ErrorOut, "description": "unknown format, or an empty study"},
@@ -194,6 +176,8 @@ def episode_segmentation(episode_id: int, s: Session = Depends(read_session)) ->
 def export(
     request: Request,
     study_id: int,
+    db: DbDep,
+    user: UserDep,
     format: str = Query("published", description="published | csv"),
     demographics: bool = Query(
         False, description="csv only, admin only: add demographics.csv keyed by participant code"
@@ -201,7 +185,6 @@ def export(
 ) -> StreamingResponse:
     from app.services.verify import HEADS_LOG
 
-    user = request.state.user
     if demographics and user.role != "admin":
         raise HTTPException(403, "only an admin may export demographics")
     if demographics and format != "csv":
@@ -212,7 +195,7 @@ def export(
         include_demographics=demographics,
         heads_log=settings.data_dir / HEADS_LOG,
     )
-    stream = exporter.export_study(get_db(request), study_id, format, opts)
+    stream = exporter.export_study(db, study_id, format, opts)
     name = f"study-{study_id}-{format}.zip"
     return StreamingResponse(
         stream,
@@ -231,27 +214,26 @@ def export(
         409: {"model": ErrorOut, "description": "request id reused for another answer"},
     },
 )
-def post_rating(request: Request, session_id: int, body: RatingIn):
+def post_rating(session_id: int, body: RatingIn, db: DbDep, user: UserDep) -> JSONResponse:
     """A rating entered by the experimenter (e.g. from a paper form): stored with the
     account as its source, so it is never mistaken for the participant's tablet."""
-    username = request.state.user.username
     res = submit_rating(
-        get_db(request),
+        db,
         session_id,
         body.value,
         body.client_request_id,
         body.episode_id,
         body.item,
-        actor=username,
+        actor=user.username,
         source="experimenter",
-        source_ref=username,
+        source_ref=user.username,
     )
     return JSONResponse(res.rating, status_code=201 if res.created else 200)
 
 
 @router.get("/sessions/{session_id}/ratings", response_model=list[RatingOut])
-def get_ratings(request: Request, session_id: int) -> list[dict]:
-    return list_ratings(get_db(request), session_id)
+def get_ratings(session_id: int, db: DbDep) -> list[dict[str, Any]]:
+    return list_ratings(db, session_id)
 
 
 # --- outcome data: a study's ratings and questionnaire answers (rows of app.services.outcomes)
@@ -319,7 +301,7 @@ def _csv_cell(v: object) -> object:
     return v
 
 
-def _csv_response(cls: type, rows: list, name: str) -> Response:
+def _csv_response(cls: type, rows: Sequence[RatingRow | AnswerRow], name: str) -> Response:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\r\n")
     names = [f.name for f in fields(cls)]
@@ -339,11 +321,11 @@ def _outcome_page(
     study_id: int,
     page: int,
     page_size: int,
-    fetch,
+    fetch: Callable[[], Sequence[RatingRow | AnswerRow]],
     cls: type,
     kind: str,
     format: str | None,
-):
+) -> Response | dict[str, Any]:
     limit = request.app.state.settings.page_size_max
     if page_size > limit:
         raise HTTPException(422, f"page_size: at most {limit}, got {page_size}")
@@ -367,6 +349,7 @@ def _outcome_page(
 def study_ratings(
     request: Request,
     study_id: int,
+    s: ReadSessionDep,
     participant: str | None = Query(None, description="participant code"),
     condition: str | None = Query(
         None, description="section condition; diversion matches every diversion:RBF-k"
@@ -375,8 +358,7 @@ def study_ratings(
     page: int = Query(1, ge=1),
     page_size: int = Query(50, ge=1),
     format: Literal["json", "csv"] | None = FORMAT_QUERY,
-    s: Session = Depends(read_session),
-):
+) -> Response | dict[str, Any]:
     """Every episode rating of a study with its trial, condition, source and exclusions, in
     (participant, section, trial) order."""
     return _outcome_page(
@@ -394,6 +376,7 @@ def study_ratings(
 def study_questionnaires(
     request: Request,
     study_id: int,
+    s: ReadSessionDep,
     participant: str | None = Query(None, description="participant code"),
     item: str | None = Query(
         None, description="an item (godspeed_likeability.1) or a whole block (godspeed_likeability)"
@@ -401,8 +384,7 @@ def study_questionnaires(
     page: int = Query(1, ge=1),
     page_size: int = Query(50, ge=1),
     format: Literal["json", "csv"] | None = FORMAT_QUERY,
-    s: Session = Depends(read_session),
-):
+) -> Response | dict[str, Any]:
     """Every end-of-session questionnaire answer of a study, with its item's anchors and
     version, in (participant, answer) order."""
     return _outcome_page(

@@ -1,6 +1,6 @@
-"""Accounts, sessions, CSRF and tablet tokens.
+"""Login sessions and CSRF for the web app (accounts themselves: app.services.accounts).
 
-* Passwords: argon2id (argon2-cffi).
+* Passwords: argon2id (argon2-cffi), hashed and checked in app.services.accounts.
 * Login session: a cookie signed with APP_SECRET_KEY (itsdangerous), HttpOnly, SameSite=Lax,
   Secure when the request came over HTTPS; it carries the user id and a CSRF token.
 * CSRF: every state-changing request authenticated by that cookie must echo the token, in the
@@ -8,27 +8,37 @@
   readable by the page's scripts in the ``csrf_token`` cookie (double submit).
 * Login rate limit: at most LOGIN_MAX_FAILURES failures per (client, username) per window.
 * Tablets never log in: a random token in the link is scoped to one session (ratings in,
-  nothing out) and can be revoked; only its sha256 is stored.
+  nothing out) and can be revoked; only its sha256 is stored (app.services.tablet).
 """
 
 from __future__ import annotations
 
-import hashlib
 import secrets
 import threading
 import time
 from collections import defaultdict, deque
 from dataclasses import dataclass
 
-from argon2 import PasswordHasher
-from argon2.exceptions import InvalidHashError, VerificationError
 from fastapi import HTTPException, Request
 from itsdangerous import BadSignature, URLSafeTimedSerializer
-from sqlalchemy import select
 
-from app.storage import audit
-from app.storage.db import Database
-from app.storage.models import ROLES, TabletToken, User, utcnow
+# Besides active_user, re-exported: scripts and tests created users and tablet links through
+# this module before the work moved to the services.
+from app.services.accounts import (  # noqa: F401
+    AuthError,
+    active_user,
+    authenticate,
+    create_user,
+    hash_password,
+    verify_password,
+)
+from app.services.tablet import (  # noqa: F401
+    issue_tablet_token,
+    revoke_tablet_tokens,
+    tablet_session,
+    tablet_token,
+)
+from app.storage.models import User
 
 COOKIE = "lab_session"
 CSRF_COOKIE = "csrf_token"
@@ -37,8 +47,6 @@ LOGIN_MAX_FAILURES = 5
 LOGIN_WINDOW_S = 15 * 60
 SAFE_METHODS = {"GET", "HEAD", "OPTIONS"}
 
-_hasher = PasswordHasher()
-
 
 @dataclass(frozen=True)
 class CurrentUser:
@@ -46,42 +54,6 @@ class CurrentUser:
     username: str
     role: str
     csrf: str
-
-
-class AuthError(ValueError):
-    pass
-
-
-def hash_password(password: str) -> str:
-    return _hasher.hash(password)
-
-
-def verify_password(password_hash: str, password: str) -> bool:
-    try:
-        return _hasher.verify(password_hash, password)
-    except (VerificationError, InvalidHashError):
-        return False
-
-
-def create_user(db: Database, username: str, password: str, role: str, actor: str = "cli") -> int:
-    if role not in ROLES:
-        raise AuthError(f"role must be one of {', '.join(ROLES)}, not {role!r}")
-    if (
-        not username
-        or len(username) > 80
-        or not username.replace("_", "").replace("-", "").replace(".", "").isalnum()
-    ):
-        raise AuthError("username: 1-80 letters, digits, '.', '_' or '-'")
-    if len(password) < 10:
-        raise AuthError("password: at least 10 characters")
-    with db.write() as s:
-        if s.scalar(select(User.id).where(User.username == username)) is not None:
-            raise AuthError(f"user {username!r} already exists")
-        u = User(username=username, password_hash=hash_password(password), role=role)
-        s.add(u)
-        s.flush()
-        audit.record(s, actor, "user_created", f"user:{u.id}", {"username": username, "role": role})
-        return u.id
 
 
 def _serializer(secret: str) -> URLSafeTimedSerializer:
@@ -115,19 +87,6 @@ class LoginLimiter:
             self._fails.pop(key, None)
 
 
-def authenticate(db: Database, username: str, password: str) -> User | None:
-    with db.read() as s:
-        u = s.scalar(select(User).where(User.username == username))
-    if u is None or u.disabled:
-        # Same work as a real check, so a missing user is not told apart by timing.
-        verify_password(_DUMMY_HASH, password)
-        return None
-    return u if verify_password(u.password_hash, password) else None
-
-
-_DUMMY_HASH = hash_password(secrets.token_hex(16))
-
-
 def session_cookie(secret: str, user: User) -> tuple[str, str]:
     csrf = secrets.token_urlsafe(24)
     return _serializer(secret).dumps({"uid": user.id, "csrf": csrf}), csrf
@@ -157,10 +116,8 @@ def current_user(request: Request) -> CurrentUser | None:
         data = _serializer(settings.secret_key).loads(raw, max_age=SESSION_MAX_AGE_S)
     except BadSignature:
         return None
-    db: Database = request.app.state.db
-    with db.read() as s:
-        u = s.get(User, int(data.get("uid", 0)))
-    if u is None or u.disabled:
+    u = active_user(request.app.state.db, int(data.get("uid", 0)))
+    if u is None:
         return None
     return CurrentUser(u.id, u.username, u.role, str(data.get("csrf", "")))
 
@@ -180,8 +137,8 @@ async def require_user(request: Request) -> CurrentUser:
         if sent is None and request.headers.get("content-type", "").startswith(
             ("application/x-www-form-urlencoded", "multipart/form-data")
         ):
-            form = await request.form()
-            sent = form.get("csrf_token")
+            field = (await request.form()).get("csrf_token")
+            sent = field if isinstance(field, str) else None
         if not sent or not secrets.compare_digest(str(sent), user.csrf):
             raise HTTPException(403, "CSRF token missing or wrong: reload the page and retry")
     request.state.user = user
@@ -193,50 +150,3 @@ async def require_admin(request: Request) -> CurrentUser:
     if user.role != "admin":
         raise HTTPException(403, "admin role required")
     return user
-
-
-# -- tablet tokens ------------------------------------------------------------------------------
-
-
-def _digest(token: str) -> str:
-    return hashlib.sha256(token.encode()).hexdigest()
-
-
-def issue_tablet_token(db: Database, session_id: int, actor: str) -> str:
-    token = secrets.token_urlsafe(24)
-    with db.write() as s:
-        s.add(TabletToken(token_sha256=_digest(token), session_id=session_id, created_by=actor))
-        audit.record(s, actor, "tablet_paired", f"session:{session_id}")
-    return token
-
-
-def revoke_tablet_tokens(db: Database, session_id: int, actor: str) -> int:
-    with db.write() as s:
-        rows = list(
-            s.scalars(
-                select(TabletToken).where(
-                    TabletToken.session_id == session_id, TabletToken.revoked_at.is_(None)
-                )
-            )
-        )
-        for r in rows:
-            r.revoked_at = utcnow()
-        audit.record(s, actor, "tablet_revoked", f"session:{session_id}", {"n": len(rows)})
-        return len(rows)
-
-
-def tablet_session(db: Database, token: str) -> int:
-    """The session a tablet token may rate in; 404 for unknown or revoked tokens (no hint
-    which)."""
-    return tablet_token(db, token)[0]
-
-
-def tablet_token(db: Database, token: str) -> tuple[int, int]:
-    """(session id, token row id) of a live tablet token; 404 as ``tablet_session``."""
-    with db.read() as s:
-        row = s.scalar(select(TabletToken).where(TabletToken.token_sha256 == _digest(token)))
-    if row is None or row.revoked_at is not None:
-        raise HTTPException(
-            404, "unknown or revoked tablet link: ask the experimenter to pair again"
-        )
-    return row.session_id, row.id

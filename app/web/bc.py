@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, Request
+from typing import Any
+
+from fastapi import APIRouter, Request
 from fastapi.responses import HTMLResponse
 from pydantic import BaseModel, Field
-from sqlalchemy import select
 
-from app.services import bc_jobs
-from app.storage.models import BCModel, Job, Study
-from app.web.deps import get_db
+from app.services import bc_training
+from app.web.deps import DbDep
 from app.web.errors import ErrorOut
 from app.web.pages import templates
 from app.web.svg import line_chart
@@ -24,101 +24,111 @@ class TrainRequest(BaseModel):
     epochs: int = Field(500, ge=1, le=5000)
 
 
-def _model_dict(m: BCModel) -> dict:
-    return {
-        "id": m.id,
-        "study_id": m.study_id,
-        "job_id": m.job_id,
-        "name": m.name,
-        "dataset": m.dataset,
-        "seed": m.seed,
-        "file_sha256": m.file_sha256,
-        "hyperparameters": m.hyperparameters,
-        "n_episodes": len(m.dataset_snapshot.get("episodes", [])),
-        "dataset_note": m.dataset_snapshot.get("note"),
-        "final_loss": m.loss_curve[-1] if m.loss_curve else None,
-        "e_imit_mean": (m.evaluation or {}).get("e_imit_mean"),
-        "e_imit_sd": (m.evaluation or {}).get("e_imit_sd"),
-        "e_imit_n": len((m.evaluation or {}).get("per_participant", {})),
-        "train_seconds": m.train_seconds,
-        "code_version": m.code_version,
-        "created_at": m.created_at.isoformat() if m.created_at else None,
-    }
+class JobOut(BaseModel):
+    id: int
+    kind: str
+    status: str
+    params: dict[str, Any]
+    progress: dict[str, Any]
+    result: dict[str, Any] | None
+    error: str | None
+    cancel_requested: bool
+    created_at: str | None
+    started_at: str | None
+    finished_at: str | None
 
 
-@router.post("/api/bc/jobs", status_code=202, tags=["api"], responses={422: {"model": ErrorOut}})
-def start_training(request: Request, body: TrainRequest) -> dict:
-    db = get_db(request)
-    try:
-        for ds in body.datasets:
-            for seed in body.seeds:
-                bc_jobs.training_set(db, body.study_id, ds, seed)
-    except (bc_jobs.BCError, LookupError) as e:
-        raise HTTPException(422, str(e)) from None
-    job_id = bc_jobs.create_job(db, "train_bc", body.model_dump(), actor="web")
-    settings = request.app.state.settings
-    bc_jobs.spawn_job(job_id, db.url, settings.data_dir)
-    return bc_jobs.get_job(db, job_id)
+class BCModelOut(BaseModel):
+    id: int
+    study_id: int
+    job_id: int | None
+    name: str
+    dataset: str
+    seed: int
+    file_sha256: str
+    hyperparameters: dict[str, Any]
+    n_episodes: int
+    dataset_note: str | None
+    final_loss: float | None
+    e_imit_mean: float | None = Field(description="imitation error on the Wizard-of-Oz runs")
+    e_imit_sd: float | None
+    e_imit_n: int = Field(description="participants the imitation error is over")
+    train_seconds: float
+    code_version: str
+    created_at: str | None
 
 
-@router.get("/api/bc/jobs", tags=["api"])
-def list_jobs(request: Request) -> list[dict]:
-    with get_db(request).read() as s:
-        return [bc_jobs.job_dict(j) for j in s.scalars(select(Job).order_by(Job.id.desc()))]
+@router.post(
+    "/api/bc/jobs",
+    status_code=202,
+    tags=["api"],
+    response_model=JobOut,
+    responses={422: {"model": ErrorOut}},
+)
+def start_training(request: Request, body: TrainRequest, db: DbDep) -> dict[str, Any]:
+    return bc_training.start_training(
+        db,
+        body.study_id,
+        body.datasets,
+        body.seeds,
+        body.model_dump(),
+        request.app.state.settings.data_dir,
+        actor="web",
+    )
 
 
-@router.get("/api/bc/jobs/{job_id}", tags=["api"], responses={404: {"model": ErrorOut}})
-def job(request: Request, job_id: int) -> dict:
-    try:
-        return bc_jobs.get_job(get_db(request), job_id)
-    except bc_jobs.BCError as e:
-        raise HTTPException(404, str(e)) from None
+@router.get("/api/bc/jobs", tags=["api"], response_model=list[JobOut])
+def list_jobs(db: DbDep) -> list[dict[str, Any]]:
+    return bc_training.list_jobs(db)
 
 
-@router.post("/api/bc/jobs/{job_id}/cancel", tags=["api"], responses={404: {"model": ErrorOut}})
-def cancel(request: Request, job_id: int) -> dict:
-    try:
-        return bc_jobs.request_cancel(get_db(request), job_id)
-    except bc_jobs.BCError as e:
-        raise HTTPException(404, str(e)) from None
+@router.get(
+    "/api/bc/jobs/{job_id}",
+    tags=["api"],
+    response_model=JobOut,
+    responses={404: {"model": ErrorOut}},
+)
+def job(job_id: int, db: DbDep) -> dict[str, Any]:
+    return bc_training.get_job(db, job_id)
 
 
-@router.get("/api/bc/models", tags=["api"])
-def models(request: Request) -> list[dict]:
-    with get_db(request).read() as s:
-        return [_model_dict(m) for m in s.scalars(select(BCModel).order_by(BCModel.id))]
+@router.post(
+    "/api/bc/jobs/{job_id}/cancel",
+    tags=["api"],
+    response_model=JobOut,
+    responses={404: {"model": ErrorOut}},
+)
+def cancel(job_id: int, db: DbDep) -> dict[str, Any]:
+    return bc_training.cancel_job(db, job_id)
+
+
+@router.get("/api/bc/models", tags=["api"], response_model=list[BCModelOut])
+def models(db: DbDep) -> list[dict[str, Any]]:
+    return bc_training.list_models(db)
 
 
 @router.get("/bc", response_class=HTMLResponse, include_in_schema=False)
-def bc_page(request: Request) -> HTMLResponse:
-    with get_db(request).read() as s:
-        ms = list(s.scalars(select(BCModel).order_by(BCModel.id)))
-        models_ = [
-            _model_dict(m)
-            | {
-                "curve_svg": line_chart(
-                    [(m.name, m.loss_curve)],
-                    None,
-                    "NLL per epoch",
-                    "epoch",
-                    "NLL",
-                    width=360,
-                    height=180,
-                )
-            }
-            for m in ms
-        ]
-        curves = [(m.name, m.loss_curve) for m in ms[-6:]]
-        jobs = [
-            bc_jobs.job_dict(j) for j in s.scalars(select(Job).order_by(Job.id.desc()).limit(20))
-        ]
-        studies = [
-            {"id": st.id, "name": st.name}
-            for st in s.scalars(
-                select(Study).where(Study.kind == "hbf_collection").order_by(Study.id)
+def bc_page(request: Request, db: DbDep) -> HTMLResponse:
+    data = bc_training.overview(db)
+    models_ = [
+        m
+        | {
+            "curve_svg": line_chart(
+                [(m["name"], m["loss_curve"])],
+                None,
+                "NLL per epoch",
+                "epoch",
+                "NLL",
+                width=360,
+                height=180,
             )
-        ]
+        }
+        for m in data["models"]
+    ]
+    curves = [(m["name"], m["loss_curve"]) for m in data["models"][-6:]]
     chart = line_chart(curves, None, "Training NLL per epoch", "epoch", "NLL") if curves else ""
     return templates.TemplateResponse(
-        request, "bc.html", {"models": models_, "jobs": jobs, "chart": chart, "studies": studies}
+        request,
+        "bc.html",
+        {"models": models_, "jobs": data["jobs"], "chart": chart, "studies": data["studies"]},
     )

@@ -11,13 +11,15 @@ import json
 import re
 from typing import Any
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI, Request, Response
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 from fastapi.routing import APIRoute
 from pydantic import BaseModel, Field
 from sqlalchemy.exc import DataError
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.services.errors import ServiceError
 
@@ -55,11 +57,23 @@ AUTH: dict[int | str, dict[str, Any]] = {
 }
 
 
-def _loc(loc: tuple) -> str:
+def _loc(loc: tuple[Any, ...]) -> str:
     return ".".join(str(x) for x in loc if x != "body") or "body"
 
 
+SMALL_BODY_BYTES = 1024 * 1024  # JSON and form bodies; uploads have their own limit
+
+
 def install(app: FastAPI) -> None:
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> Response:
+        if exc.status_code == 413 and exc.detail == "Content Too Large":
+            # Starlette's body limit: say which limit, so a client knows what to send.
+            limit = request.scope.get("starlette.max_body_size")
+            detail = f"request body larger than the limit of {limit} bytes for this route"
+            return JSONResponse({"detail": detail}, status_code=413)
+        return await http_exception_handler(request, exc)
+
     app.openapi = lambda: document(app)  # type: ignore[method-assign]
 
     @app.exception_handler(OverflowError)
@@ -181,3 +195,46 @@ def document(app: FastAPI) -> dict[str, Any]:
             schemas.pop(name, None)
     app.openapi_schema = schema
     return schema
+
+
+class JsonTooLarge:
+    """Starlette's body limit answers some oversized requests itself, in plain text ("Content
+    Too Large") before any handler runs; this outermost layer words that answer as every
+    other error is: JSON with a ``detail`` that names the limit."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        rewriting = False
+
+        async def send_json(message: Any) -> None:
+            nonlocal rewriting
+            if message["type"] == "http.response.start" and message["status"] == 413:
+                headers = dict(message.get("headers") or [])
+                if headers.get(b"content-type", b"").startswith(b"text/plain"):
+                    rewriting = True
+                    return
+            if rewriting and message["type"] == "http.response.body":
+                limit = scope.get("starlette.max_body_size")
+                detail = f"request body larger than the limit of {limit} bytes for this route"
+                body = json.dumps({"detail": detail}).encode()
+                await send(
+                    {
+                        "type": "http.response.start",
+                        "status": 413,
+                        "headers": [
+                            (b"content-type", b"application/json"),
+                            (b"content-length", str(len(body)).encode()),
+                        ],
+                    }
+                )
+                await send({"type": "http.response.body", "body": body})
+                rewriting = False
+                return
+            await send(message)
+
+        await self.app(scope, receive, send_json)

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Depends, HTTPException, Request
+from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import HTMLResponse
 from fastapi.templating import Jinja2Templates
 from markupsafe import Markup
-from sqlalchemy.orm import Session
 
 from app.config import ROOT
 from app.domain.tasks import get_task
@@ -16,7 +15,7 @@ from app.services.analyses import episode_segmentation
 from app.services.outcomes import outcomes_summary
 from app.storage import repo
 from app.storage.models import Study
-from app.web.deps import read_session
+from app.web.deps import DbDep, ReadSessionDep
 from app.web.svg import line_chart, strip_chart
 
 templates = Jinja2Templates(directory=str(ROOT / "templates"))
@@ -51,13 +50,13 @@ def _with_charts(summary: dict[str, Any]) -> dict[str, Any]:
 
 
 @router.get("/", response_class=HTMLResponse)
-def index(request: Request, s: Session = Depends(read_session)) -> HTMLResponse:
+def index(request: Request, s: ReadSessionDep) -> HTMLResponse:
     return templates.TemplateResponse(request, "index.html", {"studies": repo.study_counts(s)})
 
 
 @router.get("/studies/{study_id}", response_class=HTMLResponse)
 def study_page(
-    request: Request, study_id: int, page: int = 1, s: Session = Depends(read_session)
+    request: Request, study_id: int, s: ReadSessionDep, db: DbDep, page: int = 1
 ) -> HTMLResponse:
     st = s.get(Study, study_id)
     if st is None:
@@ -68,7 +67,7 @@ def study_page(
     if st.source is None:
         from app.services.runner import study_overview
 
-        overview = study_overview(request.app.state.db, study_id)
+        overview = study_overview(db, study_id)
     return templates.TemplateResponse(
         request,
         "study.html",
@@ -86,14 +85,13 @@ def study_page(
 
 
 @router.get("/episodes/{episode_id}", response_class=HTMLResponse)
-def episode_page(
-    request: Request, episode_id: int, s: Session = Depends(read_session)
-) -> HTMLResponse:
+def episode_page(request: Request, episode_id: int, s: ReadSessionDep) -> HTMLResponse:
     info = repo.get_episode_info(s, episode_id)
     if info is None:
         raise HTTPException(404, f"episode {episode_id} not found")
     a = repo.episode_arrays(s, episode_id)
-    t = [float(x) * info.step_period for x in a["t"]]
+    steps = a["t"]
+    t = [] if steps is None else [float(x) * info.step_period for x in steps]
     charts = []
     study = s.get(Study, info.study_id)
     seg = episode_segmentation(a, study.task if study else "fistbump")

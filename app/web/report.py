@@ -2,14 +2,26 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
 
 from app.config import ROOT
 from app.services.reproduce import code_version
 
 
 def write_report(
-    out_dir, data_dir, summary_lines, hbf, rbf, ev, ev_clean, flags, bc, kinematics
+    out_dir: Path,
+    data_dir: Path,
+    summary_lines: Sequence[str],
+    hbf: dict[str, Any],
+    rbf: dict[str, Any],
+    ev: dict[str, Any],
+    ev_clean: dict[str, Any],
+    flags: Sequence[str],
+    bc: dict[str, Any] | None,
+    kinematics: dict[str, Any],
 ) -> None:
     from app.web.pages import templates
     from app.web.results import charts_for

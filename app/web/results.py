@@ -2,57 +2,40 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import HTMLResponse
 from markupsafe import Markup
 
 from app.services.analyses import POLICIES, AnalysisSettings, study_results
-from app.web.deps import get_db
-from app.web.errors import ErrorOut
+from app.storage.db import Database
+from app.web.deps import DbDep
+from app.web.errors import INVALID, NOT_FOUND
 from app.web.pages import templates
+from app.web.schemas import AnalysisQuery, StudyResults
 from app.web.svg import bar_chart
 
 router = APIRouter()
 
 
-def analysis_settings(
-    k: int = Query(5, ge=1, le=100, description="Laplacian Score: neighbours in the kNN graph"),
-    t: float | None = Query(
-        None, gt=0, description="heat-kernel width; default: mean squared edge distance"
-    ),
-    scaling: Literal["zscore", "minmax", "none"] = Query("zscore"),
-    hbf_missing: Literal["drop_rows", "impute_median"] = Query("drop_rows"),
-    selection: Literal["fixed", "largest_gap"] = Query("largest_gap"),
-    n_rep: int | None = Query(None, ge=1, le=50),
-    guided_mapping: Literal["pool", "by_label"] = Query("pool"),
-    censored: Literal["undefined", "bound"] = Query("bound"),
-    zero_method: Literal["wilcox", "pratt", "zsplit"] = Query("zsplit"),
-    exclude_flags: list[str] = Query([], description="leave out episodes with these flags"),
-) -> AnalysisSettings:
-    if selection == "fixed" and n_rep is None:
+def analysis_settings(query: Annotated[AnalysisQuery, Query()]) -> AnalysisSettings:
+    """The settings a results request chose: the query's fields are AnalysisSettings' own."""
+    settings = AnalysisSettings(**query.model_dump())
+    if settings.selection == "fixed" and settings.n_rep is None:
         raise HTTPException(422, "n_rep: required when selection is 'fixed'")
-    if selection == "largest_gap" and n_rep is not None:
+    if settings.selection == "largest_gap" and settings.n_rep is not None:
         # largest_gap chooses the count itself; accepting n_rep here made the analysis raise (500).
         raise HTTPException(422, "n_rep: only with selection 'fixed' (largest_gap chooses it)")
-    return AnalysisSettings(
-        k=k,
-        t=t,
-        scaling=scaling,
-        hbf_missing=hbf_missing,
-        selection=selection,
-        n_rep=n_rep,
-        guided_mapping=guided_mapping,
-        censored=censored,
-        zero_method=zero_method,
-        exclude_flags=tuple(exclude_flags),
-    )
+    return settings
 
 
-def _results(request: Request, study_id: int, settings: AnalysisSettings) -> dict:
+SettingsDep = Annotated[AnalysisSettings, Depends(analysis_settings)]
+
+
+def _results(db: Database, study_id: int, settings: AnalysisSettings) -> dict[str, Any]:
     try:
-        return study_results(get_db(request), study_id, settings)
+        return study_results(db, study_id, settings)
     except LookupError as e:
         raise HTTPException(404, str(e)) from None
 
@@ -60,15 +43,14 @@ def _results(request: Request, study_id: int, settings: AnalysisSettings) -> dic
 @router.get(
     "/api/studies/{study_id}/results",
     tags=["api"],
-    responses={404: {"model": ErrorOut}, 422: {"model": ErrorOut}},
+    response_model=StudyResults,
+    responses={**NOT_FOUND, **INVALID},
 )
-def results_json(
-    request: Request, study_id: int, settings: AnalysisSettings = Depends(analysis_settings)
-) -> dict:
-    return _results(request, study_id, settings)
+def results_json(study_id: int, db: DbDep, settings: SettingsDep) -> dict[str, Any]:
+    return _results(db, study_id, settings)
 
 
-def charts_for(r: dict) -> list[Markup]:
+def charts_for(r: dict[str, Any]) -> list[Markup]:
     kind = r["kind"]
     out: list[str] = []
     if kind == "hbf_collection":
@@ -114,10 +96,8 @@ def charts_for(r: dict) -> list[Markup]:
 
 
 @router.get("/studies/{study_id}/results", response_class=HTMLResponse, include_in_schema=False)
-def results_page(
-    request: Request, study_id: int, settings: AnalysisSettings = Depends(analysis_settings)
-) -> HTMLResponse:
-    r = _results(request, study_id, settings)
+def results_page(request: Request, study_id: int, db: DbDep, settings: SettingsDep) -> HTMLResponse:
+    r = _results(db, study_id, settings)
     return templates.TemplateResponse(
         request,
         "results.html",

@@ -3,26 +3,31 @@ controller's live view and emergency stop (proxied, so the browser talks to one 
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 import httpx
-from fastapi import APIRouter, Depends, Form, HTTPException, Request
+from fastapi import APIRouter, Form, HTTPException, Request
 from fastapi.responses import HTMLResponse, RedirectResponse, StreamingResponse
 from pydantic import BaseModel, Field
-from sqlalchemy import select
 
+from app import signing
 from app.domain import session_flow as flow
 from app.domain.study import StudyConfig
-from app.services import runner
-from app.storage import audit
-from app.storage.models import BCModel, Episode, Participant, Study
-from app.web import auth
-from app.web.deps import get_db
+from app.services import bc_training, exclusions, recording, runner
+from app.services.controller_client import ControllerClient
+from app.web.deps import DbDep, UserDep
 from app.web.errors import ErrorOut
 from app.web.pages import templates
 
 router = APIRouter()
-ERRORS = {404: {"model": ErrorOut}, 409: {"model": ErrorOut}, 422: {"model": ErrorOut}}
+ERRORS: dict[int | str, dict[str, Any]] = {
+    404: {"model": ErrorOut},
+    409: {"model": ErrorOut},
+    422: {"model": ErrorOut},
+}
+CONTROLLER_DOWN: dict[int | str, dict[str, Any]] = {
+    502: {"model": ErrorOut, "description": "the controller is unreachable or failed"}
+}
 
 
 class NewStudy(BaseModel):
@@ -50,130 +55,229 @@ class Exclusion(BaseModel):
     reason: str = Field(min_length=1, max_length=500)
 
 
-@router.post("/api/studies", status_code=201, tags=["api"], responses=ERRORS)
-def create_study(request: Request, body: NewStudy, user=Depends(auth.require_user)) -> dict:
-    sid = runner.create_study(get_db(request), body.name, body.kind, body.config, user.username)
-    return {"id": sid}
+class Created(BaseModel):
+    id: int
 
 
-@router.get("/api/studies/{study_id}/overview", tags=["api"], responses=ERRORS)
-def overview(request: Request, study_id: int) -> dict:
-    return runner.study_overview(get_db(request), study_id)
+class ParticipantAdded(BaseModel):
+    participant_id: int
+    code: str = Field(description="the participant's pseudonym")
+    session_id: int
+    index: int = Field(description="the participant's position in the counterbalancing")
+
+
+class ExclusionOut(BaseModel):
+    id: int
+    excluded: bool
+    reason: str | None
+
+
+class StudyRef(BaseModel):
+    id: int
+    name: str
+    kind: str
+
+
+class RedoTarget(BaseModel):
+    trial: list[int] = Field(description="[section position, trial position]")
+    episode_id: int
+
+
+class SessionView(BaseModel):
+    """Where a session stands: the next step, progress, plan and what the tablet shows."""
+
+    session_id: int
+    study: StudyRef
+    participant: str
+    status: str
+    step: dict[str, Any]
+    message: str
+    progress: dict[str, Any]
+    plan: dict[str, Any]
+    open_rating: dict[str, Any] | None
+    questionnaires: list[str]
+    tablet_paired: bool
+    trial_id: int | None
+    redo_target: RedoTarget | None
+
+
+class OverviewStudy(StudyRef):
+    source: str | None
+
+
+class OverviewRow(BaseModel):
+    session_id: int
+    code: str
+    status: str
+    excluded: bool
+    # Absent for an imported session, which has no plan to make progress on.
+    done: int | None = None
+    total: int | None = None
+    step: str | None = None
+
+
+class ExcludedEpisode(BaseModel):
+    id: int
+    reason: str | None
+
+
+class Health(BaseModel):
+    episodes: int
+    incomplete: list[int]
+    excluded: list[ExcludedEpisode]
+    missing_ratings: list[int]
+    orders_note: str | None = Field(None, description="why there is no order table")
+
+
+class StudyOverview(BaseModel):
+    study: OverviewStudy
+    config: dict[str, Any]
+    participants: list[OverviewRow]
+    order_table: list[list[str]] = Field(description="section conditions per participant index")
+    health: Health
+
+
+class RecordingRequest(BaseModel):
+    trial_id: int
+    mode: str
+    study_id: int
+    r_div: float
+    steps: int
+    step_period: float
+    replay_episode_id: int | None
+
+
+class RecordingStarted(BaseModel):
+    episode_id: int
+    request: RecordingRequest
 
 
 @router.post(
-    "/api/studies/{study_id}/participants", status_code=201, tags=["api"], responses=ERRORS
+    "/api/studies", status_code=201, tags=["api"], response_model=Created, responses=ERRORS
+)
+def create_study(body: NewStudy, db: DbDep, user: UserDep) -> dict[str, Any]:
+    sid = runner.create_study(db, body.name, body.kind, body.config, user.username)
+    return {"id": sid}
+
+
+@router.get(
+    "/api/studies/{study_id}/overview",
+    tags=["api"],
+    response_model=StudyOverview,
+    # Keys the service leaves out (an imported session's progress) stay out of the answer.
+    response_model_exclude_unset=True,
+    responses=ERRORS,
+)
+def overview(study_id: int, db: DbDep) -> dict[str, Any]:
+    return runner.study_overview(db, study_id)
+
+
+@router.post(
+    "/api/studies/{study_id}/participants",
+    status_code=201,
+    tags=["api"],
+    response_model=ParticipantAdded,
+    responses=ERRORS,
 )
 def add_participant(
-    request: Request, study_id: int, body: NewParticipant, user=Depends(auth.require_user)
-) -> dict:
-    return runner.add_participant(get_db(request), study_id, body.model_dump(), user.username)
+    study_id: int, body: NewParticipant, db: DbDep, user: UserDep
+) -> dict[str, Any]:
+    return runner.add_participant(db, study_id, body.model_dump(), user.username)
 
 
-def _exclude(request: Request, model, row_id: int, reason: str, actor: str) -> dict:
-    """Exclusion keeps the data (visible, flagged with the reason) out of training and stats."""
-    name = model.__tablename__
-    with get_db(request).write() as s:
-        row = s.get(model, row_id)
-        if row is None:
-            raise HTTPException(404, f"{name} {row_id} not found")
-        row.excluded, row.excluded_reason = True, reason
-        audit.record(s, actor, f"{name}_excluded", f"{name}:{row_id}", {"reason": reason})
-    return {"id": row_id, "excluded": True, "reason": reason}
+@router.delete(
+    "/api/participants/{participant_id}/exclude",
+    tags=["api"],
+    response_model=ExclusionOut,
+    responses=ERRORS,
+)
+def include_participant(participant_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    return exclusions.include(db, "participant", participant_id, user.username)
 
 
-def _include(request: Request, model, row_id: int, actor: str) -> dict:
-    """Undo an exclusion; the reason it had stays in the audit trail."""
-    name = model.__tablename__
-    with get_db(request).write() as s:
-        row = s.get(model, row_id)
-        if row is None:
-            raise HTTPException(404, f"{name} {row_id} not found")
-        if not row.excluded:
-            raise HTTPException(409, f"{name} {row_id} is not excluded")
-        if name == "episode" and (row.excluded_reason or "").startswith("redo:"):
-            raise HTTPException(
-                409, f"episode {row_id} was replaced by a redo: its trial has a newer episode"
-            )
-        was = row.excluded_reason
-        row.excluded, row.excluded_reason = False, None
-        audit.record(s, actor, f"{name}_included", f"{name}:{row_id}", {"was": was})
-    return {"id": row_id, "excluded": False, "reason": None}
+@router.delete(
+    "/api/episodes/{episode_id}/exclude",
+    tags=["api"],
+    response_model=ExclusionOut,
+    responses=ERRORS,
+)
+def include_episode(episode_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    return exclusions.include(db, "episode", episode_id, user.username)
 
 
-@router.delete("/api/participants/{participant_id}/exclude", tags=["api"], responses=ERRORS)
-def include_participant(
-    request: Request, participant_id: int, user=Depends(auth.require_user)
-) -> dict:
-    return _include(request, Participant, participant_id, user.username)
-
-
-@router.delete("/api/episodes/{episode_id}/exclude", tags=["api"], responses=ERRORS)
-def include_episode(request: Request, episode_id: int, user=Depends(auth.require_user)) -> dict:
-    return _include(request, Episode, episode_id, user.username)
-
-
-@router.post("/api/participants/{participant_id}/exclude", tags=["api"], responses=ERRORS)
+@router.post(
+    "/api/participants/{participant_id}/exclude",
+    tags=["api"],
+    response_model=ExclusionOut,
+    responses=ERRORS,
+)
 def exclude_participant(
-    request: Request, participant_id: int, body: Exclusion, user=Depends(auth.require_user)
-) -> dict:
-    return _exclude(request, Participant, participant_id, body.reason, user.username)
+    participant_id: int, body: Exclusion, db: DbDep, user: UserDep
+) -> dict[str, Any]:
+    return exclusions.exclude(db, "participant", participant_id, body.reason, user.username)
 
 
-@router.post("/api/episodes/{episode_id}/exclude", tags=["api"], responses=ERRORS)
-def exclude_episode(
-    request: Request, episode_id: int, body: Exclusion, user=Depends(auth.require_user)
-) -> dict:
-    return _exclude(request, Episode, episode_id, body.reason, user.username)
+@router.post(
+    "/api/episodes/{episode_id}/exclude",
+    tags=["api"],
+    response_model=ExclusionOut,
+    responses=ERRORS,
+)
+def exclude_episode(episode_id: int, body: Exclusion, db: DbDep, user: UserDep) -> dict[str, Any]:
+    return exclusions.exclude(db, "episode", episode_id, body.reason, user.username)
 
 
-@router.get("/api/sessions/{session_id}", tags=["api"], responses=ERRORS)
-def session_state(request: Request, session_id: int) -> dict:
-    return runner.session_view(get_db(request), session_id)
+@router.get(
+    "/api/sessions/{session_id}", tags=["api"], response_model=SessionView, responses=ERRORS
+)
+def session_state(session_id: int, db: DbDep) -> dict[str, Any]:
+    return runner.session_view(db, session_id)
 
 
-@router.post("/api/sessions/{session_id}/actions", tags=["api"], responses=ERRORS)
-def session_action(
-    request: Request, session_id: int, body: ActionIn, user=Depends(auth.require_user)
-) -> dict:
+@router.post(
+    "/api/sessions/{session_id}/actions",
+    tags=["api"],
+    response_model=SessionView,
+    responses=ERRORS,
+)
+def session_action(session_id: int, body: ActionIn, db: DbDep, user: UserDep) -> dict[str, Any]:
     action = flow.Action(
         kind=body.kind,  # type: ignore[arg-type]
-        trial=tuple(body.trial) if body.trial else None,
+        trial=(body.trial[0], body.trial[1]) if body.trial else None,
         episode_id=body.episode_id,
         reason=body.reason,
         consent_version=body.consent_version,
         section_position=body.section_position,
     )
-    return runner.act(get_db(request), session_id, action, user.username)
+    return runner.act(db, session_id, action, user.username)
 
 
 def _controller(request: Request) -> str:
     return request.app.state.settings.controller_url.rstrip("/")
 
 
-def _replay_episode(request: Request) -> int | None:
-    """The simulator replays a recorded Wizard-of-Oz run as the wizard's hand and the
-    participant's pose; the first published one unless the session chose another."""
-    with get_db(request).read() as s:
-        rows = s.execute(
-            select(Episode.id, Episode.flags)
-            .join(Study, Study.id == Episode.study_id)
-            .where(Study.source.is_not(None), Episode.excluded.is_(False))
-            .order_by(Episode.id)
-        ).all()
-    return next((eid for eid, flags in rows if "frozen_pose" not in (flags or [])), None)
+def _client(request: Request) -> ControllerClient:
+    """Every command is signed: the controller takes commands from this server only."""
+    settings = request.app.state.settings
+    return ControllerClient(settings.controller_url, settings.secret_key)
+
+
+def _unreachable(request: Request, e: httpx.HTTPError) -> HTTPException:
+    return HTTPException(502, f"controller unreachable at {_controller(request)}: {e}")
 
 
 @router.post(
-    "/api/sessions/{session_id}/record", tags=["api"], responses=ERRORS | {502: {"model": ErrorOut}}
+    "/api/sessions/{session_id}/record",
+    tags=["api"],
+    response_model=RecordingStarted,
+    responses=ERRORS | CONTROLLER_DOWN,
 )
-def record(request: Request, session_id: int, user=Depends(auth.require_user)) -> dict:
-    db = get_db(request)
-    req = runner.recording_request(db, session_id, _replay_episode(request))
+def record(request: Request, session_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    req = runner.recording_request(db, session_id, recording.replay_episode(db))
     try:
-        r = httpx.post(f"{_controller(request)}/episodes", json=req, timeout=5)
+        r = _client(request).post("/episodes", req, timeout=5)
     except httpx.HTTPError as e:
-        raise HTTPException(502, f"controller unreachable at {_controller(request)}: {e}") from None
+        raise _unreachable(request, e) from None
     if r.status_code != 200:
         detail = (
             r.json().get("detail", r.text)
@@ -181,64 +285,84 @@ def record(request: Request, session_id: int, user=Depends(auth.require_user)) -
             else r.text
         )
         raise HTTPException(409 if r.status_code == 409 else 502, f"controller: {detail}")
-    with db.write() as s:
-        audit.record(
-            s,
-            user.username,
-            "recording_started",
-            f"session:{session_id}",
-            {"episode_id": r.json()["episode_id"], **req},
-        )
-    return {"episode_id": r.json()["episode_id"], "request": req}
+    episode_id = r.json()["episode_id"]
+    recording.recording_started(db, user.username, session_id, episode_id, req)
+    return {"episode_id": episode_id, "request": req}
 
 
-def _forward(request: Request, path: str) -> dict:
+def _forward(request: Request, path: str) -> Any:
     try:
-        r = httpx.post(f"{_controller(request)}{path}", timeout=2)
-        return r.json()
+        r = _client(request).post(path, timeout=2)
     except httpx.HTTPError as e:
-        raise HTTPException(502, f"controller unreachable at {_controller(request)}: {e}") from None
+        raise _unreachable(request, e) from None
+    try:
+        out = r.json()
+    except ValueError:
+        raise HTTPException(502, f"controller: {r.text[:200]}") from None
+    if r.status_code != 200:
+        raise HTTPException(502, f"controller: {out.get('detail', out)}")
+    return out
 
 
-@router.post("/api/controller/estop", tags=["api"], responses={502: {"model": ErrorOut}})
-def estop(request: Request, user=Depends(auth.require_user)) -> dict:
+# The controller's own answers are relayed as they are: their shape is the controller's.
+@router.post(
+    "/api/controller/estop",
+    tags=["api"],
+    response_model=dict[str, Any],
+    responses=CONTROLLER_DOWN,
+)
+def estop(request: Request, db: DbDep, user: UserDep) -> Any:
     out = _forward(request, "/estop")
-    with get_db(request).write() as s:
-        audit.record(s, user.username, "estop", None)
+    recording.controller_command(db, user.username, "estop")
     return out
 
 
-@router.post("/api/controller/estop/release", tags=["api"], responses={502: {"model": ErrorOut}})
-def estop_release(request: Request, user=Depends(auth.require_user)) -> dict:
+@router.post(
+    "/api/controller/estop/release",
+    tags=["api"],
+    response_model=dict[str, Any],
+    responses=CONTROLLER_DOWN,
+)
+def estop_release(request: Request, db: DbDep, user: UserDep) -> Any:
     out = _forward(request, "/estop/release")
-    with get_db(request).write() as s:
-        audit.record(s, user.username, "estop_release", None)
+    recording.controller_command(db, user.username, "estop_release")
     return out
 
 
-@router.post("/api/controller/stop", tags=["api"], responses={502: {"model": ErrorOut}})
-def stop(request: Request, user=Depends(auth.require_user)) -> dict:
+@router.post(
+    "/api/controller/stop", tags=["api"], response_model=dict[str, Any], responses=CONTROLLER_DOWN
+)
+def stop(request: Request, db: DbDep, user: UserDep) -> Any:
     out = _forward(request, "/stop")
-    with get_db(request).write() as s:
-        audit.record(s, user.username, "stop", None)
+    recording.controller_command(db, user.username, "stop")
     return out
 
 
-@router.get("/api/controller/state", tags=["api"], responses={502: {"model": ErrorOut}})
-def controller_state(request: Request) -> dict:
+@router.get(
+    "/api/controller/state",
+    tags=["api"],
+    response_model=dict[str, Any],
+    responses=CONTROLLER_DOWN,
+)
+def controller_state(request: Request) -> Any:
     try:
-        return httpx.get(f"{_controller(request)}/state", timeout=2).json()
+        return _client(request).get("/state", timeout=2).json()
     except httpx.HTTPError as e:
-        raise HTTPException(502, f"controller unreachable at {_controller(request)}: {e}") from None
+        raise _unreachable(request, e) from None
 
 
-@router.get("/api/controller/live", tags=["api"], response_class=StreamingResponse)
+@router.get(
+    "/api/controller/live",
+    tags=["api"],
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/event-stream": {}}}},
+)
 async def controller_live(request: Request) -> StreamingResponse:
-    url = f"{_controller(request)}/live"
+    client = _client(request)
 
     async def relay():
         try:
-            async with httpx.AsyncClient(timeout=None) as client, client.stream("GET", url) as r:
+            async with client.stream("/live") as r:
                 async for chunk in r.aiter_bytes():
                     if await request.is_disconnected():
                         break
@@ -252,18 +376,28 @@ async def controller_live(request: Request) -> StreamingResponse:
 # -- pages ----------------------------------------------------------------------------------
 
 
+@router.get("/controller", response_class=RedirectResponse, include_in_schema=False)
+def controller_page(request: Request, user: UserDep, page: str = "live") -> RedirectResponse:
+    """The controller's live (or camera) page, logged in: a one-minute ticket in the link."""
+    settings = request.app.state.settings
+    ticket = signing.issue_ticket(settings.secret_key, user.id, user.username, user.role)
+    path = "/camera" if page == "camera" else "/"
+    return RedirectResponse(f"{_controller(request)}{path}?ticket={ticket}", status_code=303)
+
+
 @router.get("/studies/new", response_class=HTMLResponse, include_in_schema=False)
-def new_study_form(request: Request) -> HTMLResponse:
-    with get_db(request).read() as s:
-        models = list(s.scalars(select(BCModel).order_by(BCModel.id)))
+def new_study_form(request: Request, db: DbDep) -> HTMLResponse:
     return templates.TemplateResponse(
-        request, "study_new.html", {"models": models, "csrf": request.state.user.csrf}
+        request,
+        "study_new.html",
+        {"models": bc_training.list_models(db), "csrf": request.state.user.csrf},
     )
 
 
-@router.post("/studies/new", include_in_schema=False)
+@router.post("/studies/new", response_class=RedirectResponse, include_in_schema=False)
 def new_study(
-    request: Request,
+    db: DbDep,
+    user: UserDep,
     name: str = Form(...),
     kind: str = Form(...),
     r_div: float = Form(0.5),
@@ -272,8 +406,7 @@ def new_study(
     natural_trials: int = Form(1),
     natural_model: int | None = Form(None),
     guided_model: int | None = Form(None),
-    user=Depends(auth.require_user),
-):
+) -> RedirectResponse:
     models = {k: v for k, v in (("natural", natural_model), ("guided", guided_model)) if v}
     try:
         cfg = StudyConfig(
@@ -283,33 +416,35 @@ def new_study(
             natural_trials=natural_trials,
             models=models,
         )
-        sid = runner.create_study(get_db(request), name, kind, cfg, user.username)
+        sid = runner.create_study(db, name, kind, cfg, user.username)
     except ValueError as e:
         raise HTTPException(422, str(e).splitlines()[0]) from None
     return RedirectResponse(f"/studies/{sid}", status_code=303)
 
 
-@router.post("/studies/{study_id}/participants", include_in_schema=False)
+@router.post(
+    "/studies/{study_id}/participants", response_class=RedirectResponse, include_in_schema=False
+)
 def add_participant_form(
-    request: Request,
     study_id: int,
+    db: DbDep,
+    user: UserDep,
     age_band: str = Form(""),
     gender: str = Form(""),
     robot_experience: str = Form(""),
-    user=Depends(auth.require_user),
-):
+) -> RedirectResponse:
     demo = {
         "age_band": age_band or None,
         "gender": gender or None,
         "robot_experience": robot_experience or None,
     }
-    out = runner.add_participant(get_db(request), study_id, demo, user.username)
+    out = runner.add_participant(db, study_id, demo, user.username)
     return RedirectResponse(f"/sessions/{out['session_id']}", status_code=303)
 
 
 @router.get("/sessions/{session_id}", response_class=HTMLResponse, include_in_schema=False)
-def session_page(request: Request, session_id: int) -> HTMLResponse:
-    view = runner.session_view(get_db(request), session_id)
+def session_page(request: Request, session_id: int, db: DbDep) -> HTMLResponse:
+    view = runner.session_view(db, session_id)
     return templates.TemplateResponse(
         request, "session.html", {"v": view, "consent_version": runner.CONSENT_VERSION}
     )

@@ -9,12 +9,11 @@ read, and the bytes received are counted too, for a client that sends no length 
 
 from __future__ import annotations
 
-import tempfile
 from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import Any
 
-from fastapi import Depends, File, HTTPException, Request, Response, UploadFile
+from fastapi import File, HTTPException, Request, Response, UploadFile
 from fastapi.routing import APIRoute, APIRouter
 from pydantic import BaseModel
 from starlette.types import Message
@@ -22,8 +21,7 @@ from starlette.types import Message
 from app.services import archive
 from app.services.importer import ImportConflict, import_published
 from app.services.published_reader import PublishedDataError
-from app.web import auth
-from app.web.deps import get_db
+from app.web.deps import DbDep, UserDep
 from app.web.errors import CONFLICT, INVALID, TOO_LARGE
 
 _TOO_LARGE = f"upload larger than the limit of {archive.MAX_UPLOAD_BYTES} bytes"
@@ -56,7 +54,9 @@ class _LimitedBodyRoute(APIRoute):
         return limited
 
 
-router = APIRouter(tags=["api"], route_class=_LimitedBodyRoute)
+router = APIRouter(
+    tags=["api"], route_class=_LimitedBodyRoute, max_body_size=archive.MAX_UPLOAD_BYTES
+)
 
 
 class CreatedCount(BaseModel):
@@ -84,30 +84,31 @@ class ImportOut(BaseModel):
 )
 def import_archive(
     request: Request,
+    db: DbDep,
+    user: UserDep,
     archive_file: UploadFile = File(
         alias="archive",
         description="a .zip, .tar.gz or .tar.xz holding human_feature_experiment/, "
         "robot_factor_experiment/ and evaluation_experiment/ (at the top or in one folder)",
     ),
-    user: auth.CurrentUser = Depends(auth.require_user),
-) -> dict:
-    with tempfile.TemporaryDirectory(prefix="pofw-import-") as tmp:
+) -> ImportOut:
+    with archive.work_dir(request.app.state.settings.data_dir / "tmp") as tmp:
         try:
             root = archive.extract_published(archive_file.file, Path(tmp))
-            summary = import_published(get_db(request), root, actor=user.username)
+            summary = import_published(db, root, actor=user.username)
         except archive.ArchiveError as e:
             raise HTTPException(e.status, str(e)) from None
         except PublishedDataError as e:
             raise HTTPException(422, str(e)) from None
         except ImportConflict as e:
             raise HTTPException(409, str(e)) from None
-    return {
-        "created": [
-            {"study_kind": kind, "condition": cond, "episodes": n}
+    return ImportOut(
+        created=[
+            CreatedCount(study_kind=kind, condition=cond, episodes=n)
             for (kind, cond), n in sorted(summary.created.items())
         ],
-        "episodes_created": sum(summary.created.values()),
-        "unchanged": summary.unchanged,
-        "warnings": summary.warnings,
-        "study_ids": summary.study_ids,
-    }
+        episodes_created=sum(summary.created.values()),
+        unchanged=summary.unchanged,
+        warnings=summary.warnings,
+        study_ids=summary.study_ids,
+    )

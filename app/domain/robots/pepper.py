@@ -38,6 +38,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -50,6 +51,13 @@ JOINT_NAMES: tuple[str, ...] = (
     "HipRoll",
 )
 N_JOINTS = len(JOINT_NAMES)
+JOINT_INDEX: dict[str, int] = {name: i for i, name in enumerate(JOINT_NAMES)}
+# Columns of a joint vector that tasks and diversions address by role, so that no other module
+# restates a joint's position in JOINT_NAMES.
+R_SHOULDER_PITCH = JOINT_INDEX["RShoulderPitch"]
+R_ELBOW_ROLL = JOINT_INDEX["RElbowRoll"]
+R_WRIST_YAW = JOINT_INDEX["RWristYaw"]
+HIP_ROLL = JOINT_INDEX["HipRoll"]
 
 # (lower, upper) radians, pepper.urdf (qibullet 1.4.6).
 JOINT_LIMITS: dict[str, tuple[float, float]] = {
@@ -130,7 +138,8 @@ def _rot(axis: str, angle: np.ndarray) -> np.ndarray:
 
 def _rpy(rpy: tuple[float, float, float]) -> np.ndarray:
     r, p, y = (np.asarray(v, dtype=np.float64) for v in rpy)
-    return _rot("z", y) @ _rot("y", p) @ _rot("x", r)
+    rot: np.ndarray = _rot("z", y) @ _rot("y", p) @ _rot("x", r)
+    return rot
 
 
 def forward_kinematics(
@@ -147,12 +156,11 @@ def forward_kinematics(
     batch = q.shape[:-1]
     rot = np.broadcast_to(np.eye(3), (*batch, 3, 3)).copy()
     pos = np.zeros((*batch, 3))
-    index = {name: i for i, name in enumerate(JOINT_NAMES)}
     for name, j in _CHAIN:
         pos = pos + rot @ np.asarray(j.xyz)
         if any(j.rpy):
             rot = rot @ _rpy(j.rpy)
-        angle = q[..., index[name]] * j.sign if name in index else np.zeros(batch)
+        angle = q[..., JOINT_INDEX[name]] * j.sign if name in JOINT_INDEX else np.zeros(batch)
         rot = rot @ _rot(j.axis, angle)
     pos = pos + rot @ np.asarray(hand_offset, dtype=np.float64)
     return pos, rot
@@ -169,7 +177,8 @@ def rotation_to_wxyz(rot: np.ndarray) -> np.ndarray:
 def wxyz_to_rotation(w: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) of NAOqi (wx, wy, wz) angles (..., 3)."""
     w = np.asarray(w, dtype=np.float64)
-    return _rot("z", w[..., 2]) @ _rot("y", w[..., 1]) @ _rot("x", w[..., 0])
+    rot: np.ndarray = _rot("z", w[..., 2]) @ _rot("y", w[..., 1]) @ _rot("x", w[..., 0])
+    return rot
 
 
 def hand_pose(
@@ -237,12 +246,12 @@ def episode_fk_errors(
 
 
 def fk_check(
-    dataset: object,
+    dataset: Any,  # duck-typed: see below (the domain does not import app.services)
     lag: int = 0,
     exclude_flags: Iterable[str] = (),
     hand_offset: Sequence[float] | np.ndarray = HAND_OFFSET,
     heading: str = "fk",
-) -> dict:
+) -> dict[str, Any]:
     """FK-vs-recording error statistics over every episode of a PublishedDataset.
 
     Returns a dict with the episode and step counts and, for ``height`` and
@@ -253,7 +262,7 @@ def fk_check(
     """
     skip = set(exclude_flags)
     parts: dict[str, list[np.ndarray]] = {"height": [], "horizontal": [], "orientation": []}
-    episodes = [e for e in dataset.episodes if not skip.intersection(e.flags)]  # type: ignore[attr-defined]
+    episodes = [e for e in dataset.episodes if not skip.intersection(e.flags)]
     for ep in episodes:
         a = ep.arrays
         err = episode_fk_errors(
@@ -263,7 +272,7 @@ def fk_check(
             values.append(getattr(err, key))
     if not episodes:
         raise ValueError("fk_check: no episodes to check")
-    out: dict = {"episodes": len(episodes), "lag": lag, "heading": heading}
+    out: dict[str, Any] = {"episodes": len(episodes), "lag": lag, "heading": heading}
     for key, values in parts.items():
         v = np.concatenate(values)
         out[key] = {

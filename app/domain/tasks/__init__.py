@@ -13,7 +13,13 @@ in one module of its own, without touching the core:
    ``get_task("handshake")`` works everywhere, and ``compute_hbfs`` / ``compute_rbfs`` /
    ``manipulation_check`` in :mod:`app.domain.features` use its features.
 
-``tests/test_tasks.py`` registers such a toy task to prove it.
+``tests/test_tasks.py`` registers such a toy task to prove it, and ``tests/test_second_task.py``
+declares a high-five (its own features, episode length and step period) and runs it through the
+control loop with the simulated Pepper, the segmentation, the feature extraction and BC. The
+task's ``steps``, ``step_period`` and ``window`` are the one statement of those numbers: the
+controller, the study configuration and the BC code read them from the task (fist-bump:
+``FISTBUMP.steps`` and so on), and a BC policy's layout and joint limits come from
+``PolicyConfig.for_task``.
 """
 
 from __future__ import annotations

@@ -45,6 +45,7 @@ Feature choices (all in :class:`FistBumpParams`):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, cast
 
 import numpy as np
 
@@ -61,11 +62,13 @@ from app.domain.segmentation import (
 )
 from app.domain.tasks.base import Arrays, FeatureDef, FeatureValue, JointSpec, Task
 
+# The one statement of the task's episode length and nominal step period: the controller, the
+# study configuration, the importer and the analyses read them as FISTBUMP.steps / .step_period.
 STEP_PERIOD = 0.05
 STEPS = 60
-SPEED_UNIT = "m/s (nominal, 1 step = 0.05 s)"
-TIME_UNIT = "s (nominal, 1 step = 0.05 s)"
-HIPROLL, RWRISTYAW = 5, 4  # columns of ``joints``
+SPEED_UNIT = f"m/s (nominal, 1 step = {STEP_PERIOD} s)"
+TIME_UNIT = f"s (nominal, 1 step = {STEP_PERIOD} s)"
+HIPROLL, RWRISTYAW = pepper.HIP_ROLL, pepper.R_WRIST_YAW  # columns of ``joints``
 
 
 @dataclass(frozen=True)
@@ -86,7 +89,7 @@ class FistBumpParams:
         if self.hip_reference not in ("mean", "first"):
             raise ValueError("hip_reference must be 'mean' or 'first'")
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {
             "human": self.human.to_dict(),
             "robot": self.robot.to_dict(),
@@ -122,7 +125,13 @@ def _absent(seg: Segmentation, hand: str, unit: str) -> FeatureValue | None:
 
 
 def _phase_speed(
-    seg: Segmentation, start: int, end: int, hand: str, dt: float, censored: str | None, p
+    seg: Segmentation,
+    start: int,
+    end: int,
+    hand: str,
+    dt: float,
+    censored: str | None,
+    p: FistBumpParams,
 ) -> FeatureValue:
     if end <= start:
         # The hand crossed the away threshold without one step above still_speed.
@@ -239,8 +248,9 @@ def rbf1_reach_delay(arrays: Arrays, params: FistBumpParams | None = None) -> Fe
             return FeatureValue(None, TIME_UNIT, "both reaches began before step 0")
         if p.censored == "undefined":
             return FeatureValue(None, TIME_UNIT, "robot reach began before step 0")
+        # The human reach is observed here (not censored, a hold follows): it has a start.
         return FeatureValue(
-            -h.reach_start * p.step_period, TIME_UNIT,
+            -cast(int, h.reach_start) * p.step_period, TIME_UNIT,
             "robot reach began before step 0: upper bound (robot onset taken as step 0)",
             bound="upper",
         )  # fmt: skip
@@ -253,7 +263,7 @@ def rbf1_reach_delay(arrays: Arrays, params: FistBumpParams | None = None) -> Fe
                 bound="lower",
             )  # fmt: skip
         return FeatureValue(None, TIME_UNIT, _why(h, "human", "reach start"))
-    return FeatureValue((r.reach_start - h.reach_start) * p.step_period, TIME_UNIT)
+    return FeatureValue((r.reach_start - cast(int, h.reach_start)) * p.step_period, TIME_UNIT)
 
 
 def rbf2_reach_velocity(arrays: Arrays, params: FistBumpParams | None = None) -> FeatureValue:
