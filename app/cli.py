@@ -176,7 +176,7 @@ def cmd_train_bc(args: argparse.Namespace) -> int:
             training_set(db, params["study_id"], args.dataset, seed)
     except (BCError, LookupError) as e:
         raise UsageError(str(e)) from None
-    job_id = create_job(db, "train_bc", params)
+    job_id = create_job(db, "train_bc", params, run_here=True)  # not the server's queue's
     job = run_job(db, job_id, on_progress=_progress_bar)
     if job["status"] != "done":
         raise UsageError(f"job {job_id} {job['status']}: {job['error'] or ''}".strip())
@@ -227,11 +227,15 @@ def cmd_evaluate_bc(args: argparse.Namespace) -> int:
 
 def cmd_run_job(args: argparse.Namespace) -> int:
     from app.services.bc_jobs import BCError, run_job
+    from app.services.job_queue import QueueConfig, dispatch_quietly
 
+    db = _db()
     try:
-        job = run_job(_db(), int(args.job))
+        job = run_job(db, int(args.job))
     except BCError as e:
         raise UsageError(str(e)) from None
+    # Whoever finishes starts the next queued job (the server's dispatcher would, a bit later).
+    dispatch_quietly(db, QueueConfig.from_settings(get_settings()))
     print(f"job {job['id']}: {job['status']}")
     return 0 if job["status"] in ("done", "cancelled") else 1
 
@@ -252,6 +256,45 @@ def cmd_create_user(args: argparse.Namespace) -> int:
     except AuthError as e:
         raise UsageError(str(e)) from None
     print(f"user {args.username} ({args.role}) created, id {uid}")
+    return 0
+
+
+def _user_id(db, username: str) -> int:
+    from sqlalchemy import select
+
+    from app.storage.models import User
+
+    with db.read() as s:
+        uid = s.scalar(select(User.id).where(User.username == username))
+    if uid is None:
+        raise UsageError(f"no user {username!r}")
+    return int(uid)
+
+
+def cmd_set_password(args: argparse.Namespace) -> int:
+    import getpass
+
+    from app.services.accounts import set_password
+
+    db = _db()
+    uid = _user_id(db, args.username)
+    if args.password_stdin:
+        password = sys.stdin.readline().rstrip("\n")
+    else:
+        password = getpass.getpass("new password: ")
+        if getpass.getpass("again: ") != password:
+            raise UsageError("passwords differ")
+    set_password(db, uid, password, actor="cli")  # an AuthError is an Invalid: exit 2
+    print(f"password of {args.username} changed; every session of the user ended")
+    return 0
+
+
+def cmd_end_sessions(args: argparse.Namespace) -> int:
+    from app.services.accounts import revoke_sessions
+
+    db = _db()
+    n = revoke_sessions(db, _user_id(db, args.username), "ended from the command line", "cli")
+    print(f"{n} session(s) of {args.username} ended")
     return 0
 
 
@@ -302,7 +345,13 @@ def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     s = get_settings()
-    uvicorn.run("app.main:app", host=args.host or s.host, port=args.port or s.port)
+    proxies = [p.strip() for p in s.trusted_proxies.split(",") if p.strip()]
+    # uvicorn believes X-Forwarded-For from 127.0.0.1 by default: a local client could then
+    # rotate its address past the login back-off. Only configured proxies are believed.
+    uvicorn.run(
+        "app.main:app", host=args.host or s.host, port=args.port or s.port,
+        proxy_headers=bool(proxies), forwarded_allow_ips=proxies or "",
+    )  # fmt: skip
     return 0
 
 
@@ -360,6 +409,15 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--role", default="experimenter", choices=["admin", "experimenter"])
     sp.add_argument("--password-stdin", action="store_true", help="read the password from stdin")
     sp.set_defaults(func=cmd_create_user)
+
+    sp = sub.add_parser("set-password", help="change a user's password (ends their sessions)")
+    sp.add_argument("username")
+    sp.add_argument("--password-stdin", action="store_true", help="read the password from stdin")
+    sp.set_defaults(func=cmd_set_password)
+
+    sp = sub.add_parser("end-sessions", help="log a user out everywhere")
+    sp.add_argument("username")
+    sp.set_defaults(func=cmd_end_sessions)
 
     sp = sub.add_parser("verify", help="check the audit chain, episode hashes, export manifests")
     sp.add_argument("exports", nargs="*", help="export zips to check against their manifests")

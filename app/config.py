@@ -50,6 +50,15 @@ def load_or_create_secret(data_dir: Path) -> str:
     return text
 
 
+def default_training_jobs() -> int:
+    """One training job per core this process may use, less one for the server; at least 1."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, cores - 1)
+
+
 class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="APP_", env_file=".env", extra="ignore")
 
@@ -76,12 +85,31 @@ class Settings(BaseSettings):
         30000, description="how long a SQLite writer waits for the single write lock"
     )
     page_size_max: int = Field(500, description="largest page size the list APIs accept")
+    max_training_jobs: int = Field(
+        default_factory=default_training_jobs,
+        ge=1,
+        description="training jobs running at once; more wait in the queue (default: cores - 1)",
+    )
+    max_jobs_per_user: int = Field(
+        3, ge=1, description="queued + running training jobs one user may have (more: 429)"
+    )
     controller_url: str = Field(
         "http://127.0.0.1:8001", description="the controller process the session runner drives"
     )
     public_url: str = Field(
         "http://127.0.0.1:8000",
         description="the web app's address as a browser reaches it (the controller links to it)",
+    )
+    session_idle_minutes: float = Field(
+        120, gt=0, description="a login session ends after this long without a request"
+    )
+    session_hours: float = Field(12, gt=0, description="a login session ends this long after login")
+    trusted_proxies: str = Field(
+        "",
+        description=(
+            "comma-separated addresses of reverse proxies whose X-Forwarded-For/-Proto are "
+            "believed (empty: none; the socket's address is the client)"
+        ),
     )
     log_level: str = Field("info", description="debug | info | warning | error")
 

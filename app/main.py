@@ -11,7 +11,7 @@ from pathlib import Path
 from urllib.parse import quote
 
 from fastapi import Depends, FastAPI, Request, Response
-from fastapi.responses import RedirectResponse
+from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from app.config import ROOT, Settings, get_settings
@@ -53,6 +53,10 @@ def create_app(settings: Settings | None = None, db: Database | None = None) -> 
 
     application = FastAPI(
         lifespan=lifespan,
+        # The schema and its docs page are served below, behind the login like every page.
+        docs_url=None,
+        redoc_url=None,
+        openapi_url=None,
         # Every body is bounded before it is read (a declared Content-Length answers at once;
         # a chunked body stops at the limit): JSON and forms are small; the import route
         # raises its own limit to the archive's.
@@ -63,7 +67,7 @@ def create_app(settings: Settings | None = None, db: Database | None = None) -> 
     )
     application.state.settings = settings
     application.state.db = db or Database(settings.database_url, settings.sqlite_busy_timeout_ms)
-    application.state.login_limiter = auth.LoginLimiter()
+    application.state.login_backoff = auth.BackOff()
     # Extraction folders of uploads a killed process left behind (another live server's stay).
     archive.clean_stale_work_dirs(settings.data_dir / "tmp")
     archive.clean_stale_work_dirs(Path(tempfile.gettempdir()))
@@ -79,9 +83,8 @@ def create_app(settings: Settings | None = None, db: Database | None = None) -> 
         h.setdefault("X-Content-Type-Options", "nosniff")
         h.setdefault("Referrer-Policy", "no-referrer")
         h.setdefault("X-Frame-Options", "DENY")
-        # The interactive API docs load Swagger UI from a CDN; everything else is ours.
-        if not request.url.path.startswith(("/docs", "/redoc")):
-            h.setdefault("Content-Security-Policy", CSP)
+        # Everything is ours, the vendored API docs page included.
+        h.setdefault("Content-Security-Policy", CSP)
         return response
 
     @application.exception_handler(auth.LoginRequired)
@@ -100,6 +103,21 @@ def create_app(settings: Settings | None = None, db: Database | None = None) -> 
     application.include_router(uploads.router, dependencies=logged_in)
     application.include_router(runner.router, dependencies=logged_in)
     application.include_router(pages.router, dependencies=logged_in)
+
+    @application.get("/openapi.json", include_in_schema=False, dependencies=logged_in)
+    def openapi_schema() -> JSONResponse:
+        return JSONResponse(application.openapi())
+
+    @application.get("/docs", include_in_schema=False, dependencies=logged_in)
+    def api_docs() -> HTMLResponse:
+        return HTMLResponse(
+            "<!doctype html><html lang='en'><head><meta charset='utf-8'>"
+            "<title>API docs</title><link rel='stylesheet' href='/static/swagger/swagger-ui.css'>"
+            "</head><body><div id='swagger-ui'></div>"
+            "<script src='/static/swagger/swagger-ui-bundle.js'></script>"
+            "<script src='/static/docs.js'></script></body></html>"
+        )
+
     application.mount("/static", StaticFiles(directory=str(ROOT / "static")), name="static")
     # Outside FastAPI's own body-limit layer, which answers some 413s itself in plain text.
     build = application.build_middleware_stack

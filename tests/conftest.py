@@ -48,6 +48,8 @@ import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 
+from tests.harness import logs as test_logs  # noqa: E402
+
 PG_BIN = Path("/usr/lib/postgresql/15/bin")
 
 
@@ -213,7 +215,10 @@ def client_for(tmp_path):
 
 
 def wait_until_serving(proc, url: str, output, timeout: float = 30) -> None:
-    """Poll ``url`` until the process answers; its output is the error if it dies first."""
+    """Poll ``url`` until the process answers; its output is the error if it dies first.
+
+    ``output`` is a callable giving that output, or the Path of the process's log file (the
+    error then names the file and ends with its tail)."""
     import httpx
 
     deadline = time.monotonic() + timeout
@@ -224,6 +229,11 @@ def wait_until_serving(proc, url: str, output, timeout: float = 30) -> None:
         except httpx.TransportError:
             if proc.poll() is not None or time.monotonic() > deadline:
                 proc.kill()
+                if isinstance(output, Path):
+                    why = "exited" if proc.poll() is not None else f"no answer in {timeout} s"
+                    raise RuntimeError(
+                        f"{url}: {why}; log {output}:\n{test_logs.tail(output)}"
+                    ) from None
                 raise RuntimeError(output()) from None
             time.sleep(0.1)
 
@@ -291,19 +301,69 @@ def make_trial(database, code: str = "P-TRIAL01") -> tuple[int, int]:
 
 
 @contextlib.contextmanager
-def start_controller(database_url: str, *options: str):
-    """The controller process (simulated robots, replayed poses) on a free loopback port."""
+def start_controller(database_url: str, *options: str, procs: list | None = None):
+    """The controller process (simulated robots, replayed poses) on a free loopback port.
+
+    Its output goes to ``var/test-logs/<test>-controller.log`` (tests/harness/logs.py), which a
+    failed test's report names and ends with. ``procs``, when given, gets its Popen."""
 
     port = _free_port()
     env = {**os.environ, "APP_DATABASE_URL": database_url, "APP_ENV": "test"}
     code = "import sys; from app.controller.service import main; sys.exit(main(sys.argv[1:]))"
-    proc = subprocess.Popen(
-        [sys.executable, "-c", code, "--port", str(port), "--robot", "sim", "--pose", "replay", *options],
-        cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+    log = test_logs.log_file("controller")
+    with log.open("w") as out:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", code, "--port", str(port), "--robot", "sim", "--pose", "replay", *options],
+            cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+    if procs is not None:
+        procs.append(proc)
     base = f"http://127.0.0.1:{port}"
-    wait_until_serving(proc, base + "/state", lambda: proc.stdout.read())
+    wait_until_serving(proc, base + "/state", log)
     try:
         yield base
     finally:
         stop_process(proc)
+
+
+@contextlib.contextmanager
+def start_server(database_url: str, controller_url: str, data_dir: Path, **env: str):
+    """``python -m app serve`` on a free loopback port (its base URL); its output goes to
+    ``var/test-logs/<test>-server.log``, which a failed test's report names and ends with."""
+    port = _free_port()
+    env = {
+        **os.environ,
+        "APP_DATABASE_URL": database_url,
+        "APP_CONTROLLER_URL": controller_url,
+        "APP_ENV": "test",
+        "APP_DATA_DIR": str(data_dir),
+        **env,
+    }
+    log = test_logs.log_file("server")
+    with log.open("w") as out:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "app", "serve", "--port", str(port)],
+            cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
+        )  # fmt: skip
+    base = f"http://127.0.0.1:{port}"
+    wait_until_serving(proc, base + "/login", log)
+    try:
+        yield base
+    finally:
+        stop_process(proc)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """A failed test's report ends with the logs of the processes it started (their paths and
+    tails), so a red run says why."""
+    outcome = yield
+    rep = outcome.get_result()
+    if rep.failed and (logs := test_logs.logs_of(item.nodeid)):
+        test_logs.note_failed(logs)
+        rep.sections.append(
+            (
+                "logs of the processes this test started",
+                "\n\n".join(f"--- {p} (last lines) ---\n{test_logs.tail(p)}" for p in logs),
+            )
+        )

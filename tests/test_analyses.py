@@ -203,9 +203,11 @@ def test_reproduce_writes_report_and_results(published_dir, tmp_path, capsys):
 @pytest.mark.slow
 def test_cached_results_follow_a_new_rating(imported_db, client_for):
     from app.storage import repo
+    from tests.harness.members import own_copy_of_published
 
     c = client_for(imported_db)
     sid = _sid(imported_db, "rbf_interpretation")
+    own_copy_of_published(imported_db, sid)  # published data takes no ratings
     before = c.get(f"/api/studies/{sid}/results").json()
     assert before["n_ratings"] == 0
     with imported_db.read() as s:

@@ -86,11 +86,17 @@ def test_export_endpoint_streams_a_zip(client):
 
 
 def _session_and_episode(db):
+    """A session and one of its episodes, in a study the test client's user owns (the
+    published studies are read-only: no ratings)."""
     from app.storage import repo
+    from tests.harness.members import own_copy_of_published
 
     with db.read() as s:
         sess = s.scalars(select(StudySession).order_by(StudySession.id)).first()
+        nxt = s.get(StudySession, sess.id + 1)
         infos, _ = repo.list_episodes(s)
+    for study_id in {sess.study_id, nxt.study_id}:
+        own_copy_of_published(db, study_id)
     ep = next(i for i in infos if i.session_id == sess.id)
     return sess.id, ep.id
 

@@ -38,7 +38,7 @@ def test_every_route_refuses_an_anonymous_user(imported_db, client_for):
     c = client_for(imported_db, role=None)
     seen = 0
     for path, route in all_routes(c.app.routes):
-        if path in OPEN or path in ("/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc"):
+        if path in OPEN:
             continue
         for method in route.methods - {"HEAD"}:
             r = c.request(method, _fill(path), follow_redirects=False)
@@ -104,19 +104,6 @@ def test_login_form_needs_its_csrf_token(imported_db, client_for):
     assert r.status_code == 403
 
 
-def test_login_rate_limit(imported_db, client_for):
-    c = client_for(imported_db, role=None)
-    codes = []
-    for _ in range(7):
-        page = c.get("/login")
-        token = re.search(r'name="login_csrf" value="([^"]+)"', page.text).group(1)
-        r = c.post(
-            "/login", data={"username": "nobody", "password": "guess-guess", "login_csrf": token}
-        )
-        codes.append(r.status_code)
-    assert codes[:5] == [401] * 5 and codes[5:] == [429, 429]
-
-
 def test_admin_routes_refuse_an_experimenter(imported_db, client_for):
     exp = client_for(imported_db)
     assert exp.get("/api/users").status_code == 403
@@ -127,7 +114,10 @@ def test_admin_routes_refuse_an_experimenter(imported_db, client_for):
 
 
 def test_tablet_token_is_scoped_to_its_session(imported_db, client_for):
+    from tests.harness.members import own_copy_of_published
+
     exp = client_for(imported_db)
+    own_copy_of_published(imported_db, 3)  # published data pairs no tablets
     with imported_db.read() as s:
         infos, _ = repo.list_episodes(s, 3)
     mine = infos[0]

@@ -7,7 +7,7 @@ import time
 
 import numpy as np
 import pytest
-from sqlalchemy import select
+from sqlalchemy import func, select
 
 from app.services import bc_jobs
 from app.storage.models import BCModel, Episode, Job, Study
@@ -119,8 +119,11 @@ def test_background_job_runs_in_its_own_process_and_can_be_cancelled(
     assert len(client.get("/api/bc/models").json()) == n_models  # no half-written model row
     with imported_db.read() as s:
         assert s.get(Job, long_id).pid is not None
+    # An unknown study is refused before anything is queued (the study access check: 404).
     bad = client.post("/api/bc/jobs", json={"study_id": 999, "epochs": 2})
-    assert bad.status_code == 422 and "study 999 not found" in bad.json()["detail"]
+    assert bad.status_code == 404 and "study 999 not found" in bad.json()["detail"]
+    with imported_db.read() as s:
+        assert s.scalar(select(func.count()).select_from(Job).where(Job.status == "queued")) == 0
 
 
 def test_cli_train_and_evaluate(imported_db, monkeypatch, tmp_path, capsys):

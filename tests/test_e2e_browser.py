@@ -9,14 +9,9 @@ download is never needed.
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
 import re
-import subprocess
-import sys
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 from sqlalchemy import func, select
@@ -27,10 +22,8 @@ from tests.conftest import (
     CHROMIUM_ARGS,
     ROOT,
     TEST_PASSWORD,
-    _free_port,
     start_controller,
-    stop_process,
-    wait_until_serving,
+    start_server,
 )
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
@@ -46,41 +39,17 @@ sync_api = pytest.importorskip("playwright.sync_api")
 expect = sync_api.expect
 
 
-@contextlib.contextmanager
-def _serve(database_url: str, controller_url: str, data_dir: Path, log: Path) -> Iterator[str]:
-    """``python -m app serve`` on a free port; its log goes to a file so a chatty access log
-    can never fill a pipe and stall the server."""
-
-    port = _free_port()
-    env = {
-        **os.environ,
-        "APP_DATABASE_URL": database_url,
-        "APP_CONTROLLER_URL": controller_url,
-        "APP_ENV": "test",
-        "APP_DATA_DIR": str(data_dir),
-    }
-    with log.open("w") as out:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "app", "serve", "--port", str(port)],
-            cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
-        )  # fmt: skip
-    base = f"http://127.0.0.1:{port}"
-    wait_until_serving(proc, base + "/login", log.read_text)
-    try:
-        yield base
-    finally:
-        stop_process(proc)
-
-
 @pytest.fixture
 def stack(imported_db, tmp_path) -> Iterator[str]:
     """Controller and server on the imported published data, with an experimenter account."""
     from app.web.auth import create_user
 
     create_user(imported_db, USERNAME, TEST_PASSWORD, "experimenter", actor="test")
+    # Both processes log to var/test-logs/ (tests/harness/logs.py): a failure's report ends
+    # with their tails, and CI keeps the files.
     with (
         start_controller(imported_db.url) as ctl,
-        _serve(imported_db.url, ctl, tmp_path / "var", tmp_path / "server.log") as base,
+        start_server(imported_db.url, ctl, tmp_path / "var") as base,
     ):
         yield base
 

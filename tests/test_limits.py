@@ -29,23 +29,23 @@ def test_a_declared_huge_body_is_refused_before_it_is_read(client_for, db):
 
 
 def test_a_body_without_a_length_stops_at_the_limit(client_for, db):
-    c = client_for(db, role=None)
+    c = client_for(db)
     r = c.post(
-        "/api/tablet/nosuchtoken/ratings",
+        "/api/studies",
         content=_chunks(5 * 1024 * 1024),
         headers={"Content-Type": "application/json"},
     )
     assert r.status_code == 413 and r.json()["detail"] == (
         "request body larger than the limit of 1048576 bytes for this route"
     )
-    # A logged-in JSON route is bounded the same way.
-    c2 = client_for(db)
-    r = c2.post(
-        "/api/studies",
-        content=_chunks(2 * 1024 * 1024),
+    # An anonymous client with a wrong tablet token is answered before its body is read.
+    anon = client_for(db, role=None)
+    r = anon.post(
+        "/api/tablet/nosuchtoken/ratings",
+        content=_chunks(5 * 1024 * 1024),
         headers={"Content-Type": "application/json"},
     )
-    assert r.status_code == 413
+    assert r.status_code == 404
 
 
 def test_small_bodies_and_uploads_keep_their_own_limits(client_for, db):
@@ -77,3 +77,11 @@ def test_folders_of_a_killed_upload_are_removed_at_start(tmp_path):
         assert live.is_dir()
     assert not live.exists()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_tablet_token_is_checked_before_the_body_is_parsed(client_for, db):
+    c = client_for(db, role=None)
+    # Not JSON at all: a route that parsed first would answer 422; the token answers first.
+    for path in ("/api/tablet/nosuchtoken/ratings", "/api/tablet/nosuchtoken/answers"):
+        r = c.post(path, content=b"{" * 500_000, headers={"Content-Type": "application/json"})
+        assert r.status_code == 404 and "tablet link" in r.json()["detail"], path

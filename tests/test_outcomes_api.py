@@ -18,7 +18,6 @@ import subprocess
 import sys
 import uuid
 from dataclasses import fields
-from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
@@ -386,7 +385,10 @@ def test_ratings_section_in_the_browser(built):
     from app.web.auth import create_user
 
     db, d = built["db"], built["dir"]
+    from tests.harness.members import add_member
+
     create_user(db, "ratings-browser", TEST_PASSWORD, "experimenter", actor="test")
+    add_member(db, built["study"], "ratings-browser", "viewer")
     port = _free_port()
     env = {
         **os.environ,
@@ -394,7 +396,9 @@ def test_ratings_section_in_the_browser(built):
         "APP_ENV": "test",
         "APP_DATA_DIR": str(d / "var"),
     }
-    log = Path(d / "server.log")
+    from tests.harness import logs as test_logs
+
+    log = test_logs.log_file("server")
     with log.open("w") as out:
         proc = subprocess.Popen(
             [sys.executable, "-m", "app", "serve", "--port", str(port)],

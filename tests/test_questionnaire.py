@@ -79,9 +79,11 @@ def test_blocks_have_five_point_items(block):
 def test_an_episode_is_rated_once_per_item(imported_db, client_for):
     """A late second 'open rating' click cannot let a participant rate the same run twice."""
     from app.storage import repo
+    from tests.harness.members import own_copy_of_published
 
     exp = client_for(imported_db)
     tab = client_for(imported_db, role=None)
+    own_copy_of_published(imported_db, 3)  # published data takes no ratings
     with imported_db.read() as s:
         info = repo.list_episodes(s, 3)[0][0]
     tok = exp.post(f"/api/sessions/{info.session_id}/tablet").json()["token"]

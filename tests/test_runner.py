@@ -197,7 +197,7 @@ def test_runner_refuses_out_of_order_actions(imported_db, client_for):
     assert r.json()["status"] == "ended_early"
     # Published studies are read-only.
     r = exp.post("/api/studies/1/participants", json={})
-    assert r.status_code == 422 and "read-only" in r.json()["detail"]
+    assert r.status_code == 403 and "published data is read-only" in r.json()["detail"]
 
 
 def test_session_view_says_a_tablet_is_paired(imported_db, client_for):
@@ -213,8 +213,11 @@ def test_session_view_says_a_tablet_is_paired(imported_db, client_for):
 @pytest.mark.slow
 def test_exclusions_keep_data_visible_but_out_of_the_analyses(imported_db, client_for):
     from app.storage import repo
+    from tests.harness.members import own_copy_of_published
 
     exp = client_for(imported_db)
+    # Published data is read-only: the lab's own copy of the evaluation study takes exclusions.
+    own_copy_of_published(imported_db, 3)
     with imported_db.read() as s:
         info = repo.list_episodes(s, 3, condition="wizard_of_oz")[0][0]
     r = exp.post(f"/api/episodes/{info.id}/exclude", json={"reason": "tracker lost the arm"})

@@ -51,7 +51,9 @@ EXCLUDED_CHECKS = [positive_data_acceptance, allow_header_conformance]
 # database (a private copy of the imported data) before any case runs.
 _UNUSED = f"sqlite:///{tempfile.gettempdir()}/schemathesis-never-opened.db"
 APP = create_app(Settings(env="test", database_url=_UNUSED))
-schema = schemathesis.openapi.from_asgi("/openapi.json", APP)
+# /openapi.json needs a login (issue #14); the schema is the app's own, read directly.
+schema = schemathesis.openapi.from_dict(APP.openapi())
+schema.app = APP
 for _rule in EXCLUDED:
     schema = schema.exclude(**_rule)
 

@@ -49,14 +49,14 @@ class HighFiveParams:
     human: SegmentationParams = field(
         default_factory=lambda: SegmentationParams(
             still_measure="radial", min_hold_steps=1, hold_near_peak=0.08,
-            rest_from="start", approach_direction=UP, step_period=STEP_PERIOD,
+            rest_from="start", approach_direction=UP,
         )
     )  # fmt: skip
     robot: SegmentationParams = field(
         default_factory=lambda: SegmentationParams(
             smooth_method="none", still_measure="radial", still_speed=0.01, jitter_floor=0.0025,
             away_threshold=0.15, min_hold_steps=1, hold_near_peak=0.02, rest_from="start",
-            rest_steps=1, approach_direction=UP, step_period=STEP_PERIOD,
+            rest_steps=1, approach_direction=UP,
         )
     )  # fmt: skip
     step_period: float = STEP_PERIOD

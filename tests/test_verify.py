@@ -62,11 +62,14 @@ def test_verify_checks_export_manifests(imported_db, monkeypatch, capsys, tmp_pa
 
 
 def _rated_db(imported_db, client_for):
-    """The published data plus ratings entered by an experimenter for two published episodes,
-    one of them then excluded: rows of every tracked kind to tamper with."""
+    """The published data plus ratings entered by an experimenter for two episodes of the
+    evaluation study (made the lab's own: published data is read-only), one of them then
+    excluded: rows of every tracked kind to tamper with."""
     from app.storage.repo import list_episodes
+    from tests.harness.members import own_copy_of_published
 
     exp = client_for(imported_db)
+    own_copy_of_published(imported_db, 3)  # published data takes no ratings or exclusions
     with imported_db.read() as s:
         infos = list_episodes(s, 3)[0][:2]
     for i, info in enumerate(infos):

@@ -35,7 +35,8 @@ without changing any model's mathematics:
 * ``workers`` threads each train a share of the models (each share is itself stacked); torch
   releases the GIL inside its kernels, so on this 2-core machine two shares run side by side.
   Every worker thread uses one intra-op thread and flushes denormals to zero: without that the
-  weight decay drives weights into denormal floats and updates get ~9× slower (notes).
+  weight decay drives weights into denormal floats and updates get several times slower
+  (measured: docs/measurements.md).
 """
 
 from __future__ import annotations

@@ -160,7 +160,6 @@ class SegmentationParams:
     # Direction from rest toward the partner. When given and the preferred end lies farther
     # than away_threshold along it than the other end, the other end is taken as rest.
     approach_direction: tuple[float, float, float] | None = None
-    step_period: float = 0.05  # s per step (nominal); only used to report speeds in m/s
 
     def __post_init__(self) -> None:
         if self.still_measure not in ("speed", "radial"):
@@ -173,14 +172,10 @@ class SegmentationParams:
             raise ValueError(f"rest_from must be start or end: {self.rest_from}")
         if self.approach_direction is not None and not np.any(self.approach_direction):
             raise ValueError("approach_direction must be a non-zero vector")
-        if self.still_speed <= 0 or self.away_threshold <= 0 or self.step_period <= 0:
-            raise ValueError("thresholds and the step period must be positive")
+        if self.still_speed <= 0 or self.away_threshold <= 0:
+            raise ValueError("thresholds must be positive")
         if self.min_hold_steps < 1 or self.rest_steps < 1:
             raise ValueError("min_hold_steps and rest_steps must be at least 1")
-
-    @property
-    def still_speed_m_s(self) -> float:
-        return self.still_speed / self.step_period
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

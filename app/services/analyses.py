@@ -19,6 +19,7 @@ import re
 import threading
 from collections import Counter, defaultdict
 from dataclasses import asdict, dataclass, field, replace
+from functools import cache
 from itertools import combinations
 from typing import Any, Literal
 
@@ -30,9 +31,10 @@ from app.domain.features import DiversionPair, manipulation_check, normalise
 from app.domain.laplacian import laplacian_score, select_representative
 from app.domain.segmentation import segment
 from app.domain.tasks import get_task
+from app.domain.tasks.base import FeatureDef, FeatureValue, Task
 from app.storage import repo
 from app.storage.db import Database
-from app.storage.models import AuditEvent, Episode, Rating, Study
+from app.storage.models import STEP_ARRAYS, AuditEvent, Episode, Rating, Study
 
 POLICIES = ("wizard_of_oz", "natural_bc", "guided_bc")
 
@@ -119,8 +121,47 @@ def load_study(db: Database, study_id: int, settings: AnalysisSettings) -> Study
     return StudyData(meta, keep, left_out)
 
 
-def _task_params(task_name: str, settings: AnalysisSettings):
+# What a feature raises when an episode's arrays cannot give it (an array absent, too few steps).
+_DATA_ERRORS = (KeyError, TypeError, ValueError, IndexError)
+
+
+def _total(f: FeatureDef) -> FeatureDef:
+    """``f`` whose compute never raises on an episode's data: a value it cannot compute is
+    undefined, with the reason (and the arrays the episode lacks), as any other undefined value.
+
+    A controller-recorded episode can be complete and still lack a whole array: one step
+    without a pose (the camera lost the person, or, on a loaded machine, a late loop ran past
+    the end of the replayed pose) stores a null pose, and ``repo.load_step_arrays`` then gives
+    ``None`` for the episode's whole ``observation`` and ``human_hand``. Each feature raised on
+    that (segmentation needs a (T, 3) trajectory), and so did every analysis of the study: a
+    500 on its results pages that depended on the timing of the recording.
+    """
+    compute = f.compute
+
+    def total(arrays: Any, params: Any) -> FeatureValue:
+        try:
+            return compute(arrays, params)
+        except _DATA_ERRORS as e:
+            absent = [k for k in STEP_ARRAYS if k in arrays and arrays[k] is None]
+            why = f"cannot be computed: {e}"
+            if absent:
+                why += f" (not recorded at every step: {', '.join(absent)})"
+            return FeatureValue(None, f.unit, reason=why)
+
+    return replace(f, compute=total)
+
+
+@cache
+def _total_task(task_name: str) -> Task:
+    """The task with every feature made total (``_total``); one per task name."""
     task = get_task(task_name)
+    return replace(
+        task, hbfs=tuple(_total(f) for f in task.hbfs), rbfs=tuple(_total(f) for f in task.rbfs)
+    )
+
+
+def _task_params(task_name: str, settings: AnalysisSettings):
+    task = _total_task(task_name)
     params = task.default_params
     if hasattr(params, "censored"):
         params = replace(params, censored=settings.censored)
@@ -176,14 +217,21 @@ def _phase_bands(labels: list[str]) -> list[dict[str, Any]]:
 
 def episode_segmentation(arrays: dict[str, Any], task_name: str = "fistbump") -> dict[str, Any]:
     """What an episode page draws: each hand's segmentation (phases, boundaries with their
-    state, distance from rest) and every feature with its status, flag and reason."""
+    state, distance from rest) and every feature with its status, flag and reason.
+
+    Any episode, also one still being recorded (no step or one step flushed yet) or e-stopped
+    after its first step: a hand with fewer than two steps has no segmentation and is left out,
+    as a hand never recorded is; its features say why they are undefined."""
     task, params = _task_params(task_name, AnalysisSettings())
     hands: dict[str, Any] = {}
     for hand in ("human", "robot"):
         key = f"{hand}_hand"
         if arrays.get(key) is None or not hasattr(params, hand):
             continue
-        seg = segment(arrays[key], getattr(params, hand))
+        try:
+            seg = segment(arrays[key], getattr(params, hand))
+        except _DATA_ERRORS:
+            continue
         d = seg.to_dict()
         hands[hand] = {
             "status": d["status"],
@@ -195,14 +243,10 @@ def episode_segmentation(arrays: dict[str, Any], task_name: str = "fistbump") ->
             "rest_end": d["rest_end"],
             "params": d["params"],
         }
-    features = []
-    for f in task.hbfs + task.rbfs:
-        try:
-            fv = f.compute(arrays, params).to_dict()
-        except (KeyError, TypeError, ValueError, IndexError) as e:
-            fv = {"value": None, "unit": f.unit, "reason": f"cannot be computed: {e}",
-                  "bound": None, "censored": None, "status": "undefined"}  # fmt: skip
-        features.append({"id": f.id, "kind": f.kind, "name": f.name, **fv})
+    features = [
+        {"id": f.id, "kind": f.kind, "name": f.name, **f.compute(arrays, params).to_dict()}
+        for f in task.hbfs + task.rbfs
+    ]
     return _clean({"hands": hands, "features": features, "params": params.to_dict()})
 
 
@@ -691,6 +735,17 @@ def evaluation(
 
 _CACHE: dict[tuple, dict[str, Any]] = {}
 _CACHE_LOCK = threading.Lock()
+# One computation per key at a time: requests that arrive while it runs wait for its result.
+_COMPUTING: dict[tuple, threading.Lock] = {}
+
+
+def _state(db: Database, study_id: int) -> tuple[str, int | None]:
+    """The study's kind and the latest audit event: what the cache is keyed by."""
+    with db.read() as s:
+        st = s.get(Study, study_id)
+        if st is None:
+            raise LookupError(f"study {study_id} not found")
+        return st.kind, s.scalar(select(func.max(AuditEvent.id)))
 
 
 def study_results(
@@ -699,27 +754,41 @@ def study_results(
     """The results of whichever analysis fits the study's kind.
 
     Cached per (database, study, settings, latest audit event): every change that can alter a
-    result (import, rating, exclusion, episode recorded) writes an audit event, so a new event
-    invalidates the cache and an unchanged database answers from memory.
+    result (import, rating, exclusion, an episode created, completed or aborted: the row
+    ledger's event) writes an audit event, so a new event invalidates the cache and an
+    unchanged database answers from memory. A recording's step flushes write none; they only
+    touch incomplete episodes, which the analyses leave out.
+
+    Thread-safe: concurrent requests for one key compute it once (the others wait for that
+    result), and a result is cached only when no event was written while it was computed (it
+    reads the database in more than one transaction, so it may mix two states; it is then
+    returned but not kept). The returned dict is shared between requests: read-only.
     """
     settings = settings or AnalysisSettings()
-    with db.read() as s:
-        st = s.get(Study, study_id)
-        if st is None:
-            raise LookupError(f"study {study_id} not found")
-        kind = st.kind
-        last = s.scalar(select(func.max(AuditEvent.id)))
+    kind, last = _state(db, study_id)
     key = (db.url, study_id, settings, last)
     with _CACHE_LOCK:
         hit = _CACHE.get(key)
-    if hit is not None:
-        return hit
-    out = _study_results(db, study_id, kind, settings)
-    with _CACHE_LOCK:
-        if len(_CACHE) > 64:
-            _CACHE.clear()
-        _CACHE[key] = out
-    return out
+        if hit is not None:
+            return hit
+        gate = _COMPUTING.setdefault(key, threading.Lock())
+    try:
+        with gate:
+            with _CACHE_LOCK:
+                hit = _CACHE.get(key)  # computed by the request this one waited for
+            if hit is not None:
+                return hit
+            out = _study_results(db, study_id, kind, settings)
+            if _state(db, study_id)[1] == last:
+                with _CACHE_LOCK:
+                    if len(_CACHE) > 64:
+                        _CACHE.clear()
+                    _CACHE[key] = out
+            return out
+    finally:
+        with _CACHE_LOCK:
+            if _COMPUTING.get(key) is gate and not gate.locked():
+                del _COMPUTING[key]
 
 
 def _study_results(

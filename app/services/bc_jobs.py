@@ -1,18 +1,18 @@
 """Behavioural cloning in the product: datasets from the database, training as a background
 job in its own process, stored models, and their evaluation on the Wizard-of-Oz runs.
 
-A training job is a row in ``job``; the web server (or the CLI) starts ``python -m app
-run-job ID`` as a separate process, so training never blocks a request. The process writes its
-progress (epoch, loss curve) to the row, polls the row's ``cancel_requested`` flag between
-epochs, and on success stores one file + one ``bc_model`` row per trained (dataset, seed).
+A training job is a row in ``job``; the web server queues it and the queue
+(``app.services.job_queue``) starts ``python -m app run-job ID`` as a separate process when a
+slot is free, so training never blocks a request. The process writes its progress (epoch, loss
+curve) to the row and a heartbeat every few seconds, polls the row's ``cancel_requested`` flag
+between epochs, and on success stores one file + one ``bc_model`` row per trained (dataset,
+seed). The CLI's ``train-bc`` runs its job in its own process, outside the queue.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import subprocess
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -23,8 +23,9 @@ import numpy as np
 from sqlalchemy import select
 
 from app.bc import evaluate, store
-from app.config import ROOT, get_settings
+from app.config import get_settings
 from app.domain.tasks import get_task
+from app.services import job_queue
 from app.services.analyses import AnalysisSettings, LoadedEpisode, hbf_selection, load_study
 from app.storage import audit
 from app.storage.db import Database
@@ -336,27 +337,20 @@ def reproduce_hook(epochs: int = 500, seeds: Sequence[int] = (0,)):
 # -- background jobs --------------------------------------------------------------------------
 
 
-def create_job(db: Database, kind: str, params: dict[str, Any], actor: str = "cli") -> int:
+def create_job(
+    db: Database, kind: str, params: dict[str, Any], actor: str = "cli", *, run_here: bool = False
+) -> int:
+    """A new job row: queued (for the queue to start), or with ``run_here`` already running in
+    this process (the CLI trains in the foreground; the queue's dispatcher must not take it)."""
     with db.write() as s:
         job = Job(kind=kind, status="queued", params=params, progress={})
+        if run_here:
+            now = utcnow()
+            job.status, job.started_at, job.heartbeat_at, job.pid = "running", now, now, os.getpid()
         s.add(job)
         s.flush()
         audit.record(s, actor, "job_created", f"job:{job.id}", {"kind": kind, "params": params})
         return job.id
-
-
-def spawn_job(job_id: int, database_url: str, data_dir: Path | str) -> int:
-    """Run the job in its own process (survives the request and a server restart)."""
-    env = dict(os.environ, APP_DATABASE_URL=database_url, APP_DATA_DIR=str(data_dir))
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "app", "run-job", str(job_id)],
-        cwd=str(ROOT),
-        env=env,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
-    return proc.pid
 
 
 def request_cancel(db: Database, job_id: int) -> dict[str, Any]:
@@ -373,11 +367,13 @@ def request_cancel(db: Database, job_id: int) -> dict[str, Any]:
         return job_dict(job)
 
 
-def job_dict(job: Job) -> dict[str, Any]:
+def job_dict(job: Job, queue_position: int | None = None) -> dict[str, Any]:
     return {
         "id": job.id,
         "kind": job.kind,
         "status": job.status,
+        "queue_position": queue_position if job.status == "queued" else None,
+        "requested_by": job_queue.owner_of(job.params),
         "params": job.params,
         "progress": job.progress,
         "result": job.result,
@@ -386,6 +382,7 @@ def job_dict(job: Job) -> dict[str, Any]:
         "created_at": job.created_at.isoformat() if job.created_at else None,
         "started_at": job.started_at.isoformat() if job.started_at else None,
         "finished_at": job.finished_at.isoformat() if job.finished_at else None,
+        "heartbeat_at": job.heartbeat_at.isoformat() if job.heartbeat_at else None,
     }
 
 
@@ -394,21 +391,47 @@ def get_job(db: Database, job_id: int) -> dict[str, Any]:
         job = s.get(Job, job_id)
         if job is None:
             raise BCError(f"job {job_id} not found")
-        return job_dict(job)
+        return job_dict(job, job_queue.queue_position(s, job))
+
+
+def _take(db: Database, job_id: int) -> dict[str, Any]:
+    """Make the job this process's: a queued one is claimed here (``run-job ID`` by hand), one
+    the queue claimed for this process (pid not yet written, or ours) is taken over."""
+    me = os.getpid()
+    with db.write() as s:
+        job = s.get(Job, job_id)
+        if job is None:
+            raise BCError(f"job {job_id} not found")
+        if job.status == "running" and job.pid not in (None, me):
+            raise BCError(f"job {job_id} is running in process {job.pid}")
+        if job.status not in ("queued", "running"):
+            raise BCError(f"job {job_id} is {job.status}, not queued")
+        now = utcnow()
+        if job.status == "queued":
+            job.started_at = now
+        job.status, job.pid, job.heartbeat_at = "running", me, now
+        return dict(job.params)
 
 
 def run_job(
     db: Database, job_id: int, on_progress: Callable[[int, int, list[float]], None] | None = None
 ) -> dict[str, Any]:
-    """Execute a queued train_bc job in this process."""
-    with db.write() as s:
-        job = s.get(Job, job_id)
-        if job is None:
-            raise BCError(f"job {job_id} not found")
-        if job.status != "queued":
-            raise BCError(f"job {job_id} is {job.status}, not queued")
-        job.status, job.started_at, job.pid = "running", utcnow(), os.getpid()
-        params = dict(job.params)
+    """Execute a train_bc job in this process: one queued, or claimed for this process by the
+    queue. A heartbeat thread writes ``heartbeat_at`` while it runs; should the server have
+    marked the job dead meanwhile (no heartbeat reached it), training stops and the row is
+    left as the server wrote it."""
+    params = _take(db, job_id)
+    with job_queue.Heartbeat(db, job_id) as heartbeat:
+        return _run_taken(db, job_id, params, heartbeat, on_progress)
+
+
+def _run_taken(
+    db: Database,
+    job_id: int,
+    params: dict[str, Any],
+    heartbeat: job_queue.Heartbeat,
+    on_progress: Callable[[int, int, list[float]], None] | None,
+) -> dict[str, Any]:
     epochs = int(params.get("epochs", 500))
     last = {"t": 0.0, "cancel": False, "checked": 0.0}
 
@@ -422,12 +445,17 @@ def run_job(
             last["t"] = now
             with db.write() as s:
                 j = s.get(Job, job_id)
+                if j.status != "running":
+                    heartbeat.lost.set()
+                    return
                 curve = list(j.progress.get("loss_curve", []))
                 curve.append([epoch, losses])
                 j.progress = {"epoch": epoch, "epochs": epochs, "loss_curve": curve[-600:]}
                 j.heartbeat_at = utcnow()
 
     def should_stop() -> bool:
+        if heartbeat.lost.is_set():
+            return True
         now = time.monotonic()
         if now - last["checked"] >= 0.5:
             last["checked"] = now
@@ -455,6 +483,9 @@ def run_job(
     log.info("job %s: %s %s", job_id, status, result or error or "")
     with db.write() as s:
         j = s.get(Job, job_id)
+        if j.status != "running":  # marked dead by the server while this process was silent
+            log.warning("job %s: already %s (%s), not overwritten", job_id, j.status, j.error)
+            return job_dict(j)
         j.status, j.result, j.error, j.finished_at = status, result, error, utcnow()
         audit.record(s, "bc", f"job_{status}", f"job:{job_id}", {"result": result})
         return job_dict(j)

@@ -1,15 +1,16 @@
-"""BC training as the web app offers it: checked requests become background jobs, and the
-trained models and jobs are listed for the API and the BC page."""
+"""BC training as the web app offers it: checked requests become queued background jobs
+(``app.services.job_queue`` starts them as slots free up), and the trained models and jobs are
+listed for the API and the BC page."""
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 from sqlalchemy import select
 
-from app.services import bc_jobs
-from app.services.errors import Invalid, NotFound
+from app.services import bc_jobs, job_queue
+from app.services.errors import Conflict, Invalid, NotFound
+from app.services.job_queue import QueueConfig
 from app.storage.db import Database
 from app.storage.models import BCModel, Job, Study
 
@@ -42,13 +43,18 @@ def start_training(
     datasets: list[str],
     seeds: list[int],
     params: dict[str, Any],
-    data_dir: Path | str,
+    queue: QueueConfig,
     actor: str = "web",
+    *,
+    owner: str | None = None,
+    retry_of: int | None = None,
+    spawn: job_queue.Spawn | None = None,
 ) -> dict[str, Any]:
-    """Queue a training job and start its process; the job's state is returned.
+    """Queue a training job for ``owner`` and start it if a slot is free; its state.
 
     Every training set is built first, so a request that cannot be trained (unknown study,
-    too few guided demonstrations) is refused now rather than failing in the background.
+    too few guided demonstrations) is refused now rather than failing in the background; an
+    owner with ``queue.max_per_user`` jobs queued or running is refused (TooManyJobs, 429).
     """
     try:
         for ds in datasets:
@@ -56,12 +62,58 @@ def start_training(
                 bc_jobs.training_set(db, study_id, ds, seed)
     except (bc_jobs.BCError, LookupError) as e:
         raise Invalid(str(e)) from None
-    job_id = bc_jobs.create_job(db, "train_bc", params, actor=actor)
-    bc_jobs.spawn_job(job_id, db.url, data_dir)
+    job_id = job_queue.enqueue(
+        db,
+        "train_bc",
+        params,
+        owner=owner,
+        max_per_user=queue.max_per_user,
+        actor=actor,
+        retry_of=retry_of,
+    )
+    job_queue.dispatch(db, queue, spawn)
     return bc_jobs.get_job(db, job_id)
 
 
-def get_job(db: Database, job_id: int) -> dict[str, Any]:
+def retry_job(
+    db: Database,
+    job_id: int,
+    queue: QueueConfig,
+    actor: str = "web",
+    *,
+    owner: str | None = None,
+    spawn: job_queue.Spawn | None = None,
+) -> dict[str, Any]:
+    """A new job with the same training request as a failed or cancelled one (audited as
+    ``job_retried`` on the old job); the old row stays as it ended."""
+    old = get_job(db, job_id)
+    if old["status"] not in ("failed", "cancelled"):
+        raise Conflict(
+            f"job {job_id} is {old['status']}: only a failed or cancelled job is retried"
+        )
+    request = job_queue.request_of(old["params"])
+    return start_training(
+        db,
+        int(request["study_id"]),
+        list(request.get("datasets", bc_jobs.DATASETS)),
+        [int(x) for x in request.get("seeds", [0])],
+        request,
+        queue,
+        actor,
+        owner=owner,
+        retry_of=job_id,
+        spawn=spawn,
+    )
+
+
+def refresh(db: Database, queue: QueueConfig | None) -> None:
+    """Before the jobs are shown: dead workers are marked failed and free slots filled."""
+    if queue is not None:
+        job_queue.dispatch(db, queue)
+
+
+def get_job(db: Database, job_id: int, queue: QueueConfig | None = None) -> dict[str, Any]:
+    refresh(db, queue)
     try:
         return bc_jobs.get_job(db, job_id)
     except bc_jobs.BCError as e:
@@ -75,10 +127,15 @@ def cancel_job(db: Database, job_id: int) -> dict[str, Any]:
         raise NotFound(str(e)) from None
 
 
-def list_jobs(db: Database) -> list[dict[str, Any]]:
-    """Newest first."""
+def list_jobs(db: Database, queue: QueueConfig | None = None) -> list[dict[str, Any]]:
+    """Newest first, each queued one with its place in the line."""
+    refresh(db, queue)
     with db.read() as s:
-        return [bc_jobs.job_dict(j) for j in s.scalars(select(Job).order_by(Job.id.desc()))]
+        where = job_queue.queue_positions(s)
+        return [
+            bc_jobs.job_dict(j, where.get(j.id))
+            for j in s.scalars(select(Job).order_by(Job.id.desc()))
+        ]
 
 
 def list_models(db: Database) -> list[dict[str, Any]]:
@@ -86,22 +143,29 @@ def list_models(db: Database) -> list[dict[str, Any]]:
         return [model_dict(m) for m in s.scalars(select(BCModel).order_by(BCModel.id))]
 
 
-def overview(db: Database, n_jobs: int = 20) -> dict[str, Any]:
+def overview(db: Database, n_jobs: int = 20, queue: QueueConfig | None = None) -> dict[str, Any]:
     """What the BC page shows, read in one transaction: every model with its loss curve, the
-    latest jobs and the studies training can use (HBF collection studies)."""
+    latest jobs (queued ones with their place in the line), the queue's state and the studies
+    training can use (HBF collection studies)."""
+    refresh(db, queue)
     with db.read() as s:
         models = [
             model_dict(m) | {"loss_curve": list(m.loss_curve)}
             for m in s.scalars(select(BCModel).order_by(BCModel.id))
         ]
+        where = job_queue.queue_positions(s)
         jobs = [
-            bc_jobs.job_dict(j)
+            bc_jobs.job_dict(j, where.get(j.id))
             for j in s.scalars(select(Job).order_by(Job.id.desc()).limit(n_jobs))
         ]
+        state = job_queue.queue_state(s) | {
+            "max_running": queue.max_running if queue else None,
+            "max_per_user": queue.max_per_user if queue else None,
+        }
         studies = [
             {"id": st.id, "name": st.name}
             for st in s.scalars(
                 select(Study).where(Study.kind == "hbf_collection").order_by(Study.id)
             )
         ]
-    return {"models": models, "jobs": jobs, "studies": studies}
+    return {"models": models, "jobs": jobs, "studies": studies, "queue": state}

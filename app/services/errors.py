@@ -26,3 +26,10 @@ class Conflict(ServiceError):
 
 class Invalid(ServiceError):
     status = 422
+
+
+class Forbidden(ServiceError):
+    """The request is understood but this user may not make it (not a member of the study,
+    a role too low for it, or published data, which nobody may change)."""
+
+    status = 403

@@ -29,6 +29,7 @@ from app.storage.models import (
     Rating,
     Section,
     Study,
+    StudyMember,
     StudySession,
     TabletToken,
     Trial,
@@ -42,7 +43,15 @@ CONSENT_VERSION = "v1"
 RunnerError = ServiceError
 
 
-def create_study(db: Database, name: str, kind: str, config: StudyConfig, actor: str) -> int:
+def create_study(
+    db: Database,
+    name: str,
+    kind: str,
+    config: StudyConfig,
+    actor: str,
+    owner_id: int | None = None,
+) -> int:
+    """The new study's id; ``owner_id`` (the creating account) becomes its owner."""
     if kind not in CONDITIONS_BY_KIND:
         raise Invalid(f"unknown study kind {kind!r}")
     # Plan one participant now, so an impossible configuration fails at creation, not later.
@@ -54,6 +63,8 @@ def create_study(db: Database, name: str, kind: str, config: StudyConfig, actor:
         st = Study(name=name, kind=kind, task=config.task, config=config.model_dump())
         s.add(st)
         s.flush()
+        if owner_id is not None:
+            s.add(StudyMember(study_id=st.id, user_id=owner_id, role="owner"))
         audit.record(s, actor, "study_created", f"study:{st.id}", {"kind": kind, "name": name})
         return st.id
 

@@ -284,6 +284,23 @@ class User(Base):
     __table_args__ = (CheckConstraint(f"role IN {ROLES}", name="ck_user_role"),)
 
 
+class LoginSession(Base):
+    """A login, kept on the server so that logout, a password change or an admin ends it
+    (a copied cookie then stops working). Only the token's sha256 is stored."""
+
+    __tablename__ = "login_session"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    token_sha256: Mapped[str] = mapped_column(String(64), unique=True)
+    user_id: Mapped[int] = mapped_column(
+        ForeignKey("user_account.id", ondelete="CASCADE"), index=True
+    )
+    csrf: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    last_seen_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    revoked_reason: Mapped[str | None] = mapped_column(String(40))
+
+
 class TabletToken(Base):
     """Pairs a participant's tablet with one session: ratings in, nothing out. Only the
     token's sha256 is stored, so a database dump does not hand out working links."""
@@ -295,3 +312,23 @@ class TabletToken(Base):
     created_by: Mapped[str] = mapped_column(String(80))
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+
+
+STUDY_ROLES = ("owner", "experimenter", "viewer")
+
+
+class StudyMember(Base):
+    """Who may work in a study, and how (app.services.access): an owner also manages the
+    members, an experimenter runs sessions, rates and excludes, a viewer reads. The creator
+    becomes its owner. Admins need no row; published studies have none (read-only to all)."""
+
+    __tablename__ = "study_member"
+    study_id: Mapped[int] = mapped_column(
+        ForeignKey("study.id", ondelete="CASCADE"), primary_key=True
+    )
+    user_id: Mapped[int] = mapped_column(
+        ForeignKey("user_account.id", ondelete="CASCADE"), primary_key=True, index=True
+    )
+    role: Mapped[str] = mapped_column(String(20))
+    added_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    __table_args__ = (CheckConstraint(f"role IN {STUDY_ROLES}", name="ck_study_member_role"),)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 import re
-from collections.abc import Iterator, Sequence
+from collections.abc import Collection, Iterator, Sequence
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
@@ -122,10 +122,14 @@ def list_episodes(
     condition: str | None = None,
     offset: int = 0,
     limit: int | None = None,
+    study_ids: Collection[int] | None = None,
 ) -> tuple[list[EpisodeInfo], int]:
+    """``study_ids``, when given, limits the list to those studies (the ones a user may see)."""
     q = episode_query()
     if study_id is not None:
         q = q.where(Episode.study_id == study_id)
+    if study_ids is not None:
+        q = q.where(Episode.study_id.in_(list(study_ids)))
     if participant is not None:
         q = q.where(Participant.code == participant)
     if condition is not None:

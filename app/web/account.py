@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 import secrets
 from urllib.parse import urlsplit
 
@@ -19,6 +20,13 @@ router = APIRouter(include_in_schema=False)
 log = logging.getLogger(__name__)
 
 LOGIN_CSRF = "login_csrf"
+
+
+def _login_csrf_cookie(resp: Response, request: Request, token: str) -> None:
+    resp.set_cookie(
+        LOGIN_CSRF, token, httponly=True, samesite="strict", max_age=3600,
+        secure=auth.is_https(request),
+    )  # fmt: skip
 
 
 def _safe_next(target: str | None) -> str:
@@ -39,7 +47,7 @@ def login_form(request: Request, next: str = "/") -> HTMLResponse:
     resp = templates.TemplateResponse(
         request, "login.html", {"next": _safe_next(next), "login_csrf": token, "error": None}
     )
-    resp.set_cookie(LOGIN_CSRF, token, httponly=True, samesite="strict", max_age=3600)
+    _login_csrf_cookie(resp, request, token)
     return resp
 
 
@@ -56,18 +64,22 @@ def login(
     cookie = request.cookies.get(LOGIN_CSRF, "")
     if not cookie or not secrets.compare_digest(cookie, login_csrf):
         raise HTTPException(403, "CSRF token missing or wrong: reload the login page")
-    limiter: auth.LoginLimiter = request.app.state.login_limiter
-    key = f"{request.client.host if request.client else '?'}|{username.lower()}"
-    if limiter.blocked(key):
-        raise HTTPException(429, "too many failed logins: wait 15 minutes")
-    user = accounts.log_in(db, username, password)
-    if user is None:
-        limiter.failed(key)
-        log.warning(
-            "login failed for %r from %s",
-            username[:80],
-            request.client.host if request.client else "?",
+    backoff: auth.BackOff = request.app.state.login_backoff
+    client = request.client.host if request.client else "?"
+    keys = (f"{client}|{username.lower()}", f"{client}|*")
+    wait = max(backoff.wait_s(k) for k in keys)
+    if wait > 0:
+        # Slowed, not locked: the password is not even checked until the wait is over.
+        raise HTTPException(
+            429,
+            f"too many failed logins from here: try again in {math.ceil(wait)} s",
+            headers={"Retry-After": str(math.ceil(wait))},
         )
+    user = accounts.log_in(db, username, password, failures=backoff.failures(keys[0]))
+    if user is None:
+        for k in keys:
+            backoff.failed(k)
+        log.warning("login failed for %r from %s", username[:80], client)
         token = secrets.token_urlsafe(16)
         resp = templates.TemplateResponse(
             request,
@@ -75,10 +87,10 @@ def login(
             {"next": _safe_next(next), "login_csrf": token, "error": "wrong username or password"},
             status_code=401,
         )
-        resp.set_cookie(LOGIN_CSRF, token, httponly=True, samesite="strict", max_age=3600)
+        _login_csrf_cookie(resp, request, token)
         return resp
-    limiter.reset(key)
-    value, csrf = auth.session_cookie(request.app.state.settings.secret_key, user)
+    backoff.reset(keys[0])
+    value, csrf = accounts.start_session(db, user.id)
     done = RedirectResponse(_safe_next(next), status_code=303)
     auth.set_login_cookies(done, request, value, csrf)
     done.delete_cookie(LOGIN_CSRF)
@@ -87,7 +99,9 @@ def login(
 
 
 @router.post("/logout", response_class=RedirectResponse)
-def logout(user: UserDep) -> RedirectResponse:
+def logout(request: Request, db: DbDep, user: UserDep) -> RedirectResponse:
+    # The server forgets the session: a copy of the cookie made before stops working too.
+    accounts.end_session(db, request.cookies.get(auth.COOKIE, ""))
     resp = RedirectResponse("/login", status_code=303)
     resp.delete_cookie(auth.COOKIE)
     resp.delete_cookie(auth.CSRF_COOKIE)

@@ -46,3 +46,13 @@ def add_user(body: NewUser, db: DbDep, user: AdminDep) -> dict[str, Any]:
     # accounts.AuthError is an Invalid: answered 422 with its message, like a bad body.
     uid = accounts.create_user(db, body.username, body.password, body.role, user.username)
     return {"id": uid, "username": body.username, "role": body.role}
+
+
+class SessionsEnded(BaseModel):
+    ended: int
+
+
+@router.delete("/api/users/{user_id}/sessions", response_model=SessionsEnded)
+def end_sessions(user_id: int, db: DbDep, user: AdminDep) -> dict[str, Any]:
+    """Log a user out everywhere (a lost laptop, a leaving co-worker)."""
+    return {"ended": accounts.revoke_sessions(db, user_id, "revoked by admin", user.username)}

@@ -13,7 +13,7 @@ from fastapi.responses import JSONResponse, Response, StreamingResponse
 from pydantic import BaseModel, Field
 from sqlalchemy.orm import Session
 
-from app.services import exporter
+from app.services import access, exporter
 from app.services.exporter import neutralise
 from app.services.outcomes import AnswerRow, RatingRow, answer_rows, rating_rows
 from app.services.ratings import list_ratings, submit_rating
@@ -90,12 +90,15 @@ class RatingOut(BaseModel):
 
 
 @router.get("/studies", response_model=list[StudyOut])
-def studies(s: ReadSessionDep) -> list[dict[str, Any]]:
-    return repo.study_counts(s)
+def studies(s: ReadSessionDep, user: UserDep) -> list[dict[str, Any]]:
+    """The studies the user may read: their own (as a member) and the published ones; an
+    admin's list has every study."""
+    return access.only_visible(s, user, repo.study_counts(s))
 
 
 @router.get("/studies/{study_id}", response_model=StudyDetail, responses=NOT_FOUND)
-def study(study_id: int, s: ReadSessionDep) -> dict[str, Any]:
+def study(study_id: int, s: ReadSessionDep, user: UserDep) -> dict[str, Any]:
+    access.require(s, user, study_id, "viewer")
     st = s.get(Study, study_id)
     if st is None:
         raise HTTPException(404, f"study {study_id} not found")
@@ -103,10 +106,11 @@ def study(study_id: int, s: ReadSessionDep) -> dict[str, Any]:
     return {**counts, "config": st.config}
 
 
-@router.get("/episodes", response_model=EpisodePage)
+@router.get("/episodes", response_model=EpisodePage, responses=NOT_FOUND)
 def episodes(
     request: Request,
     s: ReadSessionDep,
+    user: UserDep,
     study: int | None = Query(None, description="study id"),
     participant: str | None = Query(None, description="participant code"),
     condition: str | None = Query(
@@ -118,15 +122,24 @@ def episodes(
     limit = request.app.state.settings.page_size_max
     if page_size > limit:
         raise HTTPException(422, f"page_size: at most {limit}, got {page_size}")
+    if study is not None:
+        access.require(s, user, study, "viewer")
     items, total = repo.list_episodes(
-        s, study, participant, condition, offset=(page - 1) * page_size, limit=page_size
+        s,
+        study,
+        participant,
+        condition,
+        offset=(page - 1) * page_size,
+        limit=page_size,
+        study_ids=access.visible_study_ids(s, user),
     )
     # EpisodeOut reads the repo's EpisodeInfo by attribute: one definition of an episode.
     return EpisodePage(items=items, total=total, page=page, page_size=page_size)
 
 
 @router.get("/episodes/{episode_id}", response_model=EpisodeDetail, responses=NOT_FOUND)
-def episode(episode_id: int, s: ReadSessionDep) -> EpisodeDetail:
+def episode(episode_id: int, s: ReadSessionDep, user: UserDep) -> EpisodeDetail:
+    access.require_episode(s, user, episode_id, "viewer")
     info = repo.get_episode_info(s, episode_id)
     if info is None:
         raise HTTPException(404, f"episode {episode_id} not found")
@@ -147,11 +160,12 @@ def episode(episode_id: int, s: ReadSessionDep) -> EpisodeDetail:
     response_model=EpisodeSegmentation,
     responses=NOT_FOUND,
 )
-def episode_segmentation(episode_id: int, s: ReadSessionDep) -> dict[str, Any]:
+def episode_segmentation(episode_id: int, s: ReadSessionDep, user: UserDep) -> dict[str, Any]:
     """The episode page's segmentation, as JSON: each hand's phases and boundaries (with their
     state: observed, censored_start, censored_end, absent) and every HBF/RBF with its status."""
     from app.services.analyses import episode_segmentation as seg_of
 
+    access.require_episode(s, user, episode_id, "viewer")
     info = repo.get_episode_info(s, episode_id)
     if info is None:
         raise HTTPException(404, f"episode {episode_id} not found")
@@ -185,6 +199,7 @@ def export(
 ) -> StreamingResponse:
     from app.services.verify import HEADS_LOG
 
+    access.require(db, user, study_id, "viewer")
     if demographics and user.role != "admin":
         raise HTTPException(403, "only an admin may export demographics")
     if demographics and format != "csv":
@@ -217,6 +232,7 @@ def export(
 def post_rating(session_id: int, body: RatingIn, db: DbDep, user: UserDep) -> JSONResponse:
     """A rating entered by the experimenter (e.g. from a paper form): stored with the
     account as its source, so it is never mistaken for the participant's tablet."""
+    access.require_session(db, user, session_id, "experimenter")
     res = submit_rating(
         db,
         session_id,
@@ -231,8 +247,9 @@ def post_rating(session_id: int, body: RatingIn, db: DbDep, user: UserDep) -> JS
     return JSONResponse(res.rating, status_code=201 if res.created else 200)
 
 
-@router.get("/sessions/{session_id}/ratings", response_model=list[RatingOut])
-def get_ratings(session_id: int, db: DbDep) -> list[dict[str, Any]]:
+@router.get("/sessions/{session_id}/ratings", response_model=list[RatingOut], responses=NOT_FOUND)
+def get_ratings(session_id: int, db: DbDep, user: UserDep) -> list[dict[str, Any]]:
+    access.require_session(db, user, session_id, "viewer")
     return list_ratings(db, session_id)
 
 
@@ -350,6 +367,7 @@ def study_ratings(
     request: Request,
     study_id: int,
     s: ReadSessionDep,
+    user: UserDep,
     participant: str | None = Query(None, description="participant code"),
     condition: str | None = Query(
         None, description="section condition; diversion matches every diversion:RBF-k"
@@ -361,6 +379,7 @@ def study_ratings(
 ) -> Response | dict[str, Any]:
     """Every episode rating of a study with its trial, condition, source and exclusions, in
     (participant, section, trial) order."""
+    access.require(s, user, study_id, "viewer")
     return _outcome_page(
         request, s, study_id, page, page_size,
         lambda: rating_rows(s, study_id, participant, condition, item),
@@ -377,6 +396,7 @@ def study_questionnaires(
     request: Request,
     study_id: int,
     s: ReadSessionDep,
+    user: UserDep,
     participant: str | None = Query(None, description="participant code"),
     item: str | None = Query(
         None, description="an item (godspeed_likeability.1) or a whole block (godspeed_likeability)"
@@ -387,8 +407,63 @@ def study_questionnaires(
 ) -> Response | dict[str, Any]:
     """Every end-of-session questionnaire answer of a study, with its item's anchors and
     version, in (participant, answer) order."""
+    access.require(s, user, study_id, "viewer")
     return _outcome_page(
         request, s, study_id, page, page_size,
         lambda: answer_rows(s, study_id, participant, item),
         AnswerRow, "questionnaires", format,
     )  # fmt: skip
+
+
+# --- members: who may work in a study (app.services.access) -------------------------------
+
+
+class MemberIn(BaseModel):
+    username: str = Field(min_length=1, max_length=80)
+    role: Literal["owner", "experimenter", "viewer"] = Field(
+        description="owner: also manages members; experimenter: runs sessions, rates, "
+        "excludes; viewer: reads"
+    )
+
+
+class MemberOut(BaseModel):
+    study_id: int
+    user_id: int
+    username: str
+    role: str
+    added_at: str | None
+
+
+MEMBER_ERRORS: dict[int | str, dict[str, Any]] = {
+    **NOT_FOUND,
+    403: {"model": ErrorOut, "description": "not an owner of the study, or published data"},
+    409: {"model": ErrorOut, "description": "the study's last owner cannot step down"},
+}
+
+
+@router.get("/studies/{study_id}/members", response_model=list[MemberOut], responses=MEMBER_ERRORS)
+def members(study_id: int, db: DbDep, user: UserDep) -> list[dict[str, Any]]:
+    """Every member of the study with their role (any member may read the list)."""
+    access.require(db, user, study_id, "viewer")
+    return access.list_members(db, study_id)
+
+
+@router.post(
+    "/studies/{study_id}/members",
+    response_model=MemberOut,
+    status_code=201,
+    responses={**MEMBER_ERRORS, 200: {"model": MemberOut, "description": "a role changed"}},
+)
+def add_member(study_id: int, body: MemberIn, db: DbDep, user: UserDep) -> JSONResponse:
+    """Add an account to the study, or change its role there (owners and admins)."""
+    access.require(db, user, study_id, "owner")
+    member, created = access.set_member(db, study_id, body.username, body.role, user.username)
+    return JSONResponse(member, status_code=201 if created else 200)
+
+
+@router.delete("/studies/{study_id}/members/{user_id}", status_code=204, responses=MEMBER_ERRORS)
+def remove_member(study_id: int, user_id: int, db: DbDep, user: UserDep) -> Response:
+    """Take an account out of the study (owners and admins)."""
+    access.require(db, user, study_id, "owner")
+    access.remove_member(db, study_id, user_id, user.username)
+    return Response(status_code=204)

@@ -1,29 +1,37 @@
 """Login sessions and CSRF for the web app (accounts themselves: app.services.accounts).
 
-* Passwords: argon2id (argon2-cffi), hashed and checked in app.services.accounts.
-* Login session: a cookie signed with APP_SECRET_KEY (itsdangerous), HttpOnly, SameSite=Lax,
-  Secure when the request came over HTTPS; it carries the user id and a CSRF token.
-* CSRF: every state-changing request authenticated by that cookie must echo the token, in the
-  ``X-CSRF-Token`` header (scripts) or the ``csrf_token`` form field (forms). The token is also
-  readable by the page's scripts in the ``csrf_token`` cookie (double submit).
-* Login rate limit: at most LOGIN_MAX_FAILURES failures per (client, username) per window.
+* Passwords: argon2id (argon2-cffi), hashed and checked in app.services.accounts, which also
+  refuses common, repetitive and username-containing passwords and look-alike usernames.
+* Login session: a random token in an HttpOnly, SameSite=Lax cookie (Secure over HTTPS) that
+  names a row of ``login_session`` on the server (only its sha256 is stored). Logout, a password
+  change and an admin revoke the row, so a copied cookie stops working; a session also ends
+  after ``APP_SESSION_IDLE_MINUTES`` without a request and ``APP_SESSION_HOURS`` after login.
+* CSRF: every state-changing request authenticated by that cookie must echo the session's
+  token, in the ``X-CSRF-Token`` header (scripts) or the ``csrf_token`` form field (forms). The
+  token is also readable by the page's scripts in the ``csrf_token`` cookie (double submit).
+* Failed logins: an exponential back-off per (client, username) and per client, never a lock-out
+  (``BackOff``): the owner of an attacked account waits at most ``BACKOFF_MAX_S`` and can log in
+  from another address at once. The client is the socket's address unless the request came
+  through a proxy named in ``APP_TRUSTED_PROXIES`` (``python -m app serve`` passes that list to
+  uvicorn, which otherwise ignores ``X-Forwarded-For``). Failures are audited aggregated: the
+  1st, 2nd, 4th, 8th ... of a key, with the count, so a flood cannot fill the audit trail.
 * Tablets never log in: a random token in the link is scoped to one session (ratings in,
   nothing out) and can be revoked; only its sha256 is stored (app.services.tablet).
 """
 
 from __future__ import annotations
 
+import math
 import secrets
 import threading
 import time
-from collections import defaultdict, deque
 from dataclasses import dataclass
 
 from fastapi import HTTPException, Request
-from itsdangerous import BadSignature, URLSafeTimedSerializer
 
 # Besides active_user, re-exported: scripts and tests created users and tablet links through
 # this module before the work moved to the services.
+from app.services import accounts
 from app.services.accounts import (  # noqa: F401
     AuthError,
     active_user,
@@ -38,13 +46,13 @@ from app.services.tablet import (  # noqa: F401
     tablet_session,
     tablet_token,
 )
-from app.storage.models import User
 
 COOKIE = "lab_session"
 CSRF_COOKIE = "csrf_token"
-SESSION_MAX_AGE_S = 12 * 3600
-LOGIN_MAX_FAILURES = 5
-LOGIN_WINDOW_S = 15 * 60
+SESSION_MAX_AGE_S = 12 * 3600  # the cookie's own lifetime; the server's limits come first
+FREE_FAILURES = 3  # failures of a key before any delay
+BACKOFF_MAX_S = 60.0
+BACKOFF_FORGET_S = 15 * 60  # a key's failures are forgotten after this long without one
 SAFE_METHODS = {"GET", "HEAD", "OPTIONS"}
 
 
@@ -56,44 +64,57 @@ class CurrentUser:
     csrf: str
 
 
-def _serializer(secret: str) -> URLSafeTimedSerializer:
-    return URLSafeTimedSerializer(secret, salt="lab-session")
+class BackOff:
+    """Failed logins per key: after ``FREE_FAILURES`` each further attempt must wait 1, 2, 4,
+    ... up to ``BACKOFF_MAX_S`` seconds after the last failure. In memory (one server process
+    per lab; several servers each slow an attacker on their own)."""
 
-
-class LoginLimiter:
-    """Failures per key in a sliding window; in memory (one server process per lab)."""
-
-    def __init__(self, max_failures: int = LOGIN_MAX_FAILURES, window_s: float = LOGIN_WINDOW_S):
-        self.max, self.window = max_failures, window_s
-        self._fails: dict[str, deque[float]] = defaultdict(deque)
+    def __init__(self, clock=time.monotonic) -> None:
+        self._clock = clock
+        self._fails: dict[str, tuple[int, float]] = {}
         self._lock = threading.Lock()
 
-    def _prune(self, key: str, now: float) -> deque[float]:
-        q = self._fails[key]
-        while q and now - q[0] > self.window:
-            q.popleft()
-        return q
-
-    def blocked(self, key: str) -> bool:
+    def wait_s(self, key: str) -> float:
+        """Seconds before ``key`` may try again (0: now)."""
         with self._lock:
-            return len(self._prune(key, time.monotonic())) >= self.max
+            n, last = self._fails.get(key, (0, 0.0))
+            now = self._clock()
+            if n and now - last > BACKOFF_FORGET_S:
+                self._fails.pop(key, None)
+                return 0.0
+            if n < FREE_FAILURES:
+                return 0.0
+            delay = min(BACKOFF_MAX_S, 2.0 ** (n - FREE_FAILURES))
+            return max(0.0, last + delay - now)
 
-    def failed(self, key: str) -> None:
+    def failed(self, key: str) -> int:
+        """Count a failure; the key's count."""
         with self._lock:
-            self._prune(key, time.monotonic()).append(time.monotonic())
+            n, _ = self._fails.get(key, (0, 0.0))
+            self._fails[key] = (n + 1, self._clock())
+            return n + 1
+
+    def failures(self, key: str) -> int:
+        with self._lock:
+            return self._fails.get(key, (0, 0.0))[0]
 
     def reset(self, key: str) -> None:
         with self._lock:
             self._fails.pop(key, None)
 
 
-def session_cookie(secret: str, user: User) -> tuple[str, str]:
-    csrf = secrets.token_urlsafe(24)
-    return _serializer(secret).dumps({"uid": user.id, "csrf": csrf}), csrf
+def worth_auditing(count: int) -> bool:
+    """1, 2, 4, 8, ...: a flood of failures leaves a logarithmic trail, with its count."""
+    return count > 0 and math.log2(count).is_integer()
+
+
+def is_https(request: Request) -> bool:
+    # A forged X-Forwarded-Proto only adds Secure, which costs the forger its own cookie.
+    return request.url.scheme == "https" or request.headers.get("x-forwarded-proto") == "https"
 
 
 def set_login_cookies(response, request: Request, value: str, csrf: str) -> None:
-    secure = request.url.scheme == "https" or request.headers.get("x-forwarded-proto") == "https"
+    secure = is_https(request)
     response.set_cookie(
         COOKIE, value, max_age=SESSION_MAX_AGE_S, httponly=True, samesite="lax", secure=secure
     )
@@ -108,18 +129,22 @@ def set_login_cookies(response, request: Request, value: str, csrf: str) -> None
 
 
 def current_user(request: Request) -> CurrentUser | None:
-    raw = request.cookies.get(COOKIE)
-    if not raw:
+    """The user of the login session the cookie names; the session lives on the server, so
+    logout, a password change or an admin ends it whatever copy of the cookie exists."""
+    token = request.cookies.get(COOKIE)
+    if not token or len(token) > 200:
         return None
     settings = request.app.state.settings
-    try:
-        data = _serializer(settings.secret_key).loads(raw, max_age=SESSION_MAX_AGE_S)
-    except BadSignature:
+    login = accounts.session_login(
+        request.app.state.db,
+        token,
+        idle_s=settings.session_idle_minutes * 60,
+        absolute_s=settings.session_hours * 3600,
+    )
+    if login is None:
         return None
-    u = active_user(request.app.state.db, int(data.get("uid", 0)))
-    if u is None:
-        return None
-    return CurrentUser(u.id, u.username, u.role, str(data.get("csrf", "")))
+    u = login.user
+    return CurrentUser(u.id, u.username, u.role, login.csrf)
 
 
 class LoginRequired(Exception):

@@ -1,20 +1,45 @@
-"""BC models and training jobs: JSON API and the page that follows a job's progress."""
+"""BC models and training jobs: JSON API and the page that follows a job's progress.
+
+The router's lifespan runs the job queue's dispatcher thread (app.services.job_queue) for as
+long as the app runs: it starts queued jobs left by a restart and then every few seconds.
+"""
 
 from __future__ import annotations
 
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from typing import Any
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, FastAPI, Request
 from fastapi.responses import HTMLResponse
 from pydantic import BaseModel, Field
 
-from app.services import bc_training
-from app.web.deps import DbDep
+from app.services import access, bc_training, job_queue
+from app.web.deps import DbDep, UserDep
 from app.web.errors import ErrorOut
 from app.web.pages import templates
 from app.web.svg import line_chart
 
-router = APIRouter()
+
+def _queue(request: Request) -> job_queue.QueueConfig:
+    return job_queue.QueueConfig.from_settings(request.app.state.settings)
+
+
+@asynccontextmanager
+async def _dispatcher(app: FastAPI) -> AsyncIterator[None]:
+    queue = job_queue.QueueConfig.from_settings(app.state.settings)
+    dispatcher = job_queue.Dispatcher(app.state.db, queue)
+    dispatcher.start()
+    try:
+        yield
+    finally:
+        dispatcher.stop()
+
+
+router = APIRouter(lifespan=_dispatcher)
+TOO_MANY: dict[int | str, dict[str, Any]] = {
+    429: {"model": ErrorOut, "description": "the user has too many jobs queued or running"}
+}
 
 
 class TrainRequest(BaseModel):
@@ -28,6 +53,10 @@ class JobOut(BaseModel):
     id: int
     kind: str
     status: str
+    queue_position: int | None = Field(
+        None, description="while queued: its place in the line (1 starts next)"
+    )
+    requested_by: str | None = Field(None, description="the user whose job it is")
     params: dict[str, Any]
     progress: dict[str, Any]
     result: dict[str, Any] | None
@@ -36,6 +65,9 @@ class JobOut(BaseModel):
     created_at: str | None
     started_at: str | None
     finished_at: str | None
+    heartbeat_at: str | None = Field(
+        None, description="the worker's last sign of life; silent for 30 s: marked failed"
+    )
 
 
 class BCModelOut(BaseModel):
@@ -63,23 +95,29 @@ class BCModelOut(BaseModel):
     status_code=202,
     tags=["api"],
     response_model=JobOut,
-    responses={422: {"model": ErrorOut}},
+    responses={422: {"model": ErrorOut}, **TOO_MANY},
 )
-def start_training(request: Request, body: TrainRequest, db: DbDep) -> dict[str, Any]:
+def start_training(
+    request: Request, body: TrainRequest, db: DbDep, user: UserDep
+) -> dict[str, Any]:
+    access.require_training(db, user, body.study_id)
     return bc_training.start_training(
         db,
         body.study_id,
         body.datasets,
         body.seeds,
         body.model_dump(),
-        request.app.state.settings.data_dir,
-        actor="web",
+        _queue(request),
+        actor=user.username,
+        owner=user.username,
     )
 
 
 @router.get("/api/bc/jobs", tags=["api"], response_model=list[JobOut])
-def list_jobs(db: DbDep) -> list[dict[str, Any]]:
-    return bc_training.list_jobs(db)
+def list_jobs(request: Request, db: DbDep, user: UserDep) -> list[dict[str, Any]]:
+    """The jobs of the studies the user may read (an admin: every job)."""
+    jobs = bc_training.list_jobs(db, _queue(request))
+    return access.only_visible(db, user, jobs, key=access.job_row_study)
 
 
 @router.get(
@@ -88,8 +126,9 @@ def list_jobs(db: DbDep) -> list[dict[str, Any]]:
     response_model=JobOut,
     responses={404: {"model": ErrorOut}},
 )
-def job(job_id: int, db: DbDep) -> dict[str, Any]:
-    return bc_training.get_job(db, job_id)
+def job(request: Request, job_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    access.require_job(db, user, job_id, "viewer")
+    return bc_training.get_job(db, job_id, _queue(request))
 
 
 @router.post(
@@ -98,18 +137,38 @@ def job(job_id: int, db: DbDep) -> dict[str, Any]:
     response_model=JobOut,
     responses={404: {"model": ErrorOut}},
 )
-def cancel(job_id: int, db: DbDep) -> dict[str, Any]:
+def cancel(job_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    access.require_job(db, user, job_id, "train")
     return bc_training.cancel_job(db, job_id)
 
 
+@router.post(
+    "/api/bc/jobs/{job_id}/retry",
+    status_code=202,
+    tags=["api"],
+    response_model=JobOut,
+    responses={404: {"model": ErrorOut}, 409: {"model": ErrorOut}, **TOO_MANY},
+)
+def retry(request: Request, job_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    """A new job with the same request as a failed or cancelled one (it joins the queue)."""
+    access.require_job(db, user, job_id, "train")
+    return bc_training.retry_job(
+        db, job_id, _queue(request), actor=user.username, owner=user.username
+    )
+
+
 @router.get("/api/bc/models", tags=["api"], response_model=list[BCModelOut])
-def models(db: DbDep) -> list[dict[str, Any]]:
-    return bc_training.list_models(db)
+def models(db: DbDep, user: UserDep) -> list[dict[str, Any]]:
+    """The models trained on studies the user may read (an admin: every model)."""
+    return access.only_visible(db, user, bc_training.list_models(db), key="study_id")
 
 
 @router.get("/bc", response_class=HTMLResponse, include_in_schema=False)
-def bc_page(request: Request, db: DbDep) -> HTMLResponse:
-    data = bc_training.overview(db)
+def bc_page(request: Request, db: DbDep, user: UserDep) -> HTMLResponse:
+    data = bc_training.overview(db, queue=_queue(request))
+    data["models"] = access.only_visible(db, user, data["models"], key="study_id")
+    data["jobs"] = access.only_visible(db, user, data["jobs"], key=access.job_row_study)
+    data["studies"] = access.only_visible(db, user, data["studies"])
     models_ = [
         m
         | {
@@ -130,5 +189,11 @@ def bc_page(request: Request, db: DbDep) -> HTMLResponse:
     return templates.TemplateResponse(
         request,
         "bc.html",
-        {"models": models_, "jobs": data["jobs"], "chart": chart, "studies": data["studies"]},
+        {
+            "models": models_,
+            "jobs": data["jobs"],
+            "chart": chart,
+            "studies": data["studies"],
+            "queue": data["queue"],
+        },
     )

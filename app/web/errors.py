@@ -53,7 +53,11 @@ TOO_LARGE: dict[int | str, dict[str, Any]] = {
 }
 AUTH: dict[int | str, dict[str, Any]] = {
     401: {"model": ErrorOut, "description": "not logged in"},
-    403: {"model": ErrorOut, "description": "CSRF token missing or wrong, or role not allowed"},
+    403: {
+        "model": ErrorOut,
+        "description": "CSRF token missing or wrong, role not allowed, not a member of the "
+        "study (or a role too low in it), or published data (read-only)",
+    },
 }
 
 

@@ -11,11 +11,12 @@ from markupsafe import Markup
 
 from app.config import ROOT
 from app.domain.tasks import get_task
+from app.services import access
 from app.services.analyses import episode_segmentation
 from app.services.outcomes import outcomes_summary
 from app.storage import repo
 from app.storage.models import Study
-from app.web.deps import DbDep, ReadSessionDep
+from app.web.deps import DbDep, ReadSessionDep, UserDep
 from app.web.svg import line_chart, strip_chart
 
 templates = Jinja2Templates(directory=str(ROOT / "templates"))
@@ -50,14 +51,16 @@ def _with_charts(summary: dict[str, Any]) -> dict[str, Any]:
 
 
 @router.get("/", response_class=HTMLResponse)
-def index(request: Request, s: ReadSessionDep) -> HTMLResponse:
-    return templates.TemplateResponse(request, "index.html", {"studies": repo.study_counts(s)})
+def index(request: Request, s: ReadSessionDep, user: UserDep) -> HTMLResponse:
+    studies = access.only_visible(s, user, repo.study_counts(s))
+    return templates.TemplateResponse(request, "index.html", {"studies": studies})
 
 
 @router.get("/studies/{study_id}", response_class=HTMLResponse)
 def study_page(
-    request: Request, study_id: int, s: ReadSessionDep, db: DbDep, page: int = 1
+    request: Request, study_id: int, s: ReadSessionDep, db: DbDep, user: UserDep, page: int = 1
 ) -> HTMLResponse:
+    access.require(s, user, study_id, "viewer")
     st = s.get(Study, study_id)
     if st is None:
         raise HTTPException(404, f"study {study_id} not found")
@@ -85,7 +88,10 @@ def study_page(
 
 
 @router.get("/episodes/{episode_id}", response_class=HTMLResponse)
-def episode_page(request: Request, episode_id: int, s: ReadSessionDep) -> HTMLResponse:
+def episode_page(
+    request: Request, episode_id: int, s: ReadSessionDep, user: UserDep
+) -> HTMLResponse:
+    access.require_episode(s, user, episode_id, "viewer")
     info = repo.get_episode_info(s, episode_id)
     if info is None:
         raise HTTPException(404, f"episode {episode_id} not found")

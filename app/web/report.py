@@ -23,6 +23,7 @@ def write_report(
     bc: dict[str, Any] | None,
     kinematics: dict[str, Any],
 ) -> None:
+    from app.domain.tasks.fistbump import FISTBUMP
     from app.web.pages import templates
     from app.web.results import charts_for
 
@@ -42,6 +43,7 @@ def write_report(
         sensitivity={"flags": list(flags), "rbf": ev_clean["rbf"], "all": ev["rbf"]},
         bc=bc,
         kinematics=kinematics,
+        step_period=FISTBUMP.step_period,
         query="",
     )
     (out_dir / "report.html").write_text(html)

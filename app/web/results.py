@@ -8,9 +8,10 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import HTMLResponse
 from markupsafe import Markup
 
+from app.services import access
 from app.services.analyses import POLICIES, AnalysisSettings, study_results
 from app.storage.db import Database
-from app.web.deps import DbDep
+from app.web.deps import DbDep, UserDep
 from app.web.errors import INVALID, NOT_FOUND
 from app.web.pages import templates
 from app.web.schemas import AnalysisQuery, StudyResults
@@ -46,7 +47,8 @@ def _results(db: Database, study_id: int, settings: AnalysisSettings) -> dict[st
     response_model=StudyResults,
     responses={**NOT_FOUND, **INVALID},
 )
-def results_json(study_id: int, db: DbDep, settings: SettingsDep) -> dict[str, Any]:
+def results_json(study_id: int, db: DbDep, user: UserDep, settings: SettingsDep) -> dict[str, Any]:
+    access.require(db, user, study_id, "viewer")
     return _results(db, study_id, settings)
 
 
@@ -96,7 +98,10 @@ def charts_for(r: dict[str, Any]) -> list[Markup]:
 
 
 @router.get("/studies/{study_id}/results", response_class=HTMLResponse, include_in_schema=False)
-def results_page(request: Request, study_id: int, db: DbDep, settings: SettingsDep) -> HTMLResponse:
+def results_page(
+    request: Request, study_id: int, db: DbDep, user: UserDep, settings: SettingsDep
+) -> HTMLResponse:
+    access.require(db, user, study_id, "viewer")
     r = _results(db, study_id, settings)
     return templates.TemplateResponse(
         request,

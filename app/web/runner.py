@@ -13,7 +13,7 @@ from pydantic import BaseModel, Field
 from app import signing
 from app.domain import session_flow as flow
 from app.domain.study import StudyConfig
-from app.services import bc_training, exclusions, recording, runner
+from app.services import access, bc_training, exclusions, recording, runner
 from app.services.controller_client import ControllerClient
 from app.web.deps import DbDep, UserDep
 from app.web.errors import ErrorOut
@@ -156,7 +156,9 @@ class RecordingStarted(BaseModel):
     "/api/studies", status_code=201, tags=["api"], response_model=Created, responses=ERRORS
 )
 def create_study(body: NewStudy, db: DbDep, user: UserDep) -> dict[str, Any]:
-    sid = runner.create_study(db, body.name, body.kind, body.config, user.username)
+    sid = runner.create_study(
+        db, body.name, body.kind, body.config, user.username, owner_id=user.id
+    )
     return {"id": sid}
 
 
@@ -168,7 +170,8 @@ def create_study(body: NewStudy, db: DbDep, user: UserDep) -> dict[str, Any]:
     response_model_exclude_unset=True,
     responses=ERRORS,
 )
-def overview(study_id: int, db: DbDep) -> dict[str, Any]:
+def overview(study_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    access.require(db, user, study_id, "viewer")
     return runner.study_overview(db, study_id)
 
 
@@ -182,6 +185,7 @@ def overview(study_id: int, db: DbDep) -> dict[str, Any]:
 def add_participant(
     study_id: int, body: NewParticipant, db: DbDep, user: UserDep
 ) -> dict[str, Any]:
+    access.require(db, user, study_id, "experimenter")
     return runner.add_participant(db, study_id, body.model_dump(), user.username)
 
 
@@ -192,6 +196,7 @@ def add_participant(
     responses=ERRORS,
 )
 def include_participant(participant_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    access.require_participant(db, user, participant_id, "experimenter")
     return exclusions.include(db, "participant", participant_id, user.username)
 
 
@@ -202,6 +207,7 @@ def include_participant(participant_id: int, db: DbDep, user: UserDep) -> dict[s
     responses=ERRORS,
 )
 def include_episode(episode_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    access.require_episode(db, user, episode_id, "experimenter")
     return exclusions.include(db, "episode", episode_id, user.username)
 
 
@@ -214,6 +220,7 @@ def include_episode(episode_id: int, db: DbDep, user: UserDep) -> dict[str, Any]
 def exclude_participant(
     participant_id: int, body: Exclusion, db: DbDep, user: UserDep
 ) -> dict[str, Any]:
+    access.require_participant(db, user, participant_id, "experimenter")
     return exclusions.exclude(db, "participant", participant_id, body.reason, user.username)
 
 
@@ -224,13 +231,15 @@ def exclude_participant(
     responses=ERRORS,
 )
 def exclude_episode(episode_id: int, body: Exclusion, db: DbDep, user: UserDep) -> dict[str, Any]:
+    access.require_episode(db, user, episode_id, "experimenter")
     return exclusions.exclude(db, "episode", episode_id, body.reason, user.username)
 
 
 @router.get(
     "/api/sessions/{session_id}", tags=["api"], response_model=SessionView, responses=ERRORS
 )
-def session_state(session_id: int, db: DbDep) -> dict[str, Any]:
+def session_state(session_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    access.require_session(db, user, session_id, "viewer")
     return runner.session_view(db, session_id)
 
 
@@ -241,6 +250,7 @@ def session_state(session_id: int, db: DbDep) -> dict[str, Any]:
     responses=ERRORS,
 )
 def session_action(session_id: int, body: ActionIn, db: DbDep, user: UserDep) -> dict[str, Any]:
+    access.require_session(db, user, session_id, "experimenter")
     action = flow.Action(
         kind=body.kind,  # type: ignore[arg-type]
         trial=(body.trial[0], body.trial[1]) if body.trial else None,
@@ -273,6 +283,7 @@ def _unreachable(request: Request, e: httpx.HTTPError) -> HTTPException:
     responses=ERRORS | CONTROLLER_DOWN,
 )
 def record(request: Request, session_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    access.require_session(db, user, session_id, "experimenter")
     req = runner.recording_request(db, session_id, recording.replay_episode(db))
     try:
         r = _client(request).post("/episodes", req, timeout=5)
@@ -386,11 +397,10 @@ def controller_page(request: Request, user: UserDep, page: str = "live") -> Redi
 
 
 @router.get("/studies/new", response_class=HTMLResponse, include_in_schema=False)
-def new_study_form(request: Request, db: DbDep) -> HTMLResponse:
+def new_study_form(request: Request, db: DbDep, user: UserDep) -> HTMLResponse:
+    models = access.only_visible(db, user, bc_training.list_models(db), key="study_id")
     return templates.TemplateResponse(
-        request,
-        "study_new.html",
-        {"models": bc_training.list_models(db), "csrf": request.state.user.csrf},
+        request, "study_new.html", {"models": models, "csrf": user.csrf}
     )
 
 
@@ -416,7 +426,7 @@ def new_study(
             natural_trials=natural_trials,
             models=models,
         )
-        sid = runner.create_study(db, name, kind, cfg, user.username)
+        sid = runner.create_study(db, name, kind, cfg, user.username, owner_id=user.id)
     except ValueError as e:
         raise HTTPException(422, str(e).splitlines()[0]) from None
     return RedirectResponse(f"/studies/{sid}", status_code=303)
@@ -438,12 +448,14 @@ def add_participant_form(
         "gender": gender or None,
         "robot_experience": robot_experience or None,
     }
+    access.require(db, user, study_id, "experimenter")
     out = runner.add_participant(db, study_id, demo, user.username)
     return RedirectResponse(f"/sessions/{out['session_id']}", status_code=303)
 
 
 @router.get("/sessions/{session_id}", response_class=HTMLResponse, include_in_schema=False)
-def session_page(request: Request, session_id: int, db: DbDep) -> HTMLResponse:
+def session_page(request: Request, session_id: int, db: DbDep, user: UserDep) -> HTMLResponse:
+    access.require_session(db, user, session_id, "viewer")
     view = runner.session_view(db, session_id)
     return templates.TemplateResponse(
         request, "session.html", {"v": view, "consent_version": runner.CONSENT_VERSION}

@@ -8,21 +8,45 @@ other participants can be read with it.
 from __future__ import annotations
 
 import io
+from collections.abc import Callable, Coroutine
 from typing import Annotated, Any
 
 import segno
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Request, Response
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.routing import APIRoute
 from pydantic import BaseModel, Field
 
-from app.services import runner
+from app.services import access, runner
 from app.services import tablet as tablets
+from app.services.errors import NotFound
 from app.services.ratings import LIKERT_ANCHORS
 from app.web.deps import DbDep, UserDep
 from app.web.errors import ErrorOut
 from app.web.pages import templates
 
-router = APIRouter(tags=["tablet"])
+
+class _TokenFirstRoute(APIRoute):
+    """Checks the link's token before FastAPI reads and parses the body: an anonymous client
+    with a wrong token costs a digest lookup, not a JSON parse of up to the body limit."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+
+        async def token_first(request: Request) -> Response:
+            token = request.path_params.get("token")
+            if token is not None and request.method == "POST":
+                try:
+                    await run_in_threadpool(tablets.tablet_token, request.app.state.db, token)
+                except NotFound as e:
+                    return JSONResponse({"detail": str(e)}, status_code=404)
+            return await handler(request)
+
+        return token_first
+
+
+router = APIRouter(tags=["tablet"], route_class=_TokenFirstRoute)
 experimenter = APIRouter(tags=["api"])
 
 QUESTION = tablets.QUESTION
@@ -162,6 +186,7 @@ def _qr_svg(url: str) -> str:
     responses={404: {"model": ErrorOut}},
 )
 def pair_tablet(request: Request, session_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    access.require_session(db, user, session_id, "experimenter")
     token = tablets.pair_tablet(db, session_id, user.username)
     url = str(request.base_url).rstrip("/") + f"/t/{token}"
     return {"url": url, "token": token, "qr_svg": _qr_svg(url)}
@@ -169,6 +194,7 @@ def pair_tablet(request: Request, session_id: int, db: DbDep, user: UserDep) -> 
 
 @experimenter.delete("/api/sessions/{session_id}/tablet", response_model=TabletsRevoked)
 def unpair_tablet(session_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    access.require_session(db, user, session_id, "experimenter")
     return {"revoked": tablets.revoke_tablet_tokens(db, session_id, user.username)}
 
 
@@ -178,6 +204,7 @@ def unpair_tablet(session_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
     responses=ERRORS,
 )
 def open_questionnaire(session_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    access.require_session(db, user, session_id, "experimenter")
     blocks = runner.open_questionnaire(db, session_id, user.username)
     return {"open_questionnaire": blocks}
 
@@ -186,5 +213,6 @@ def open_questionnaire(session_id: int, db: DbDep, user: UserDep) -> dict[str, A
     "/api/sessions/{session_id}/open-rating", response_model=RatingOpened, responses=ERRORS
 )
 def open_rating(session_id: int, body: OpenRating, db: DbDep, user: UserDep) -> dict[str, Any]:
+    access.require_session(db, user, session_id, "experimenter")
     runner.open_rating(db, session_id, body.episode_id, body.item, user.username)
     return {"open_rating": body.model_dump()}

@@ -74,6 +74,9 @@ from typing import Any
 
 import httpx
 
+from app.domain.tasks.fistbump import FISTBUMP
+from tests.harness.logs import log_file
+
 ROOT = Path(__file__).resolve().parents[2]
 DEFAULT_DATA = ROOT.parent / "shared" / "datasets" / "process-oriented-framework" / "data"
 PG_BIN = Path("/usr/lib/postgresql/15/bin")
@@ -175,7 +178,9 @@ class AppProcess:
 
 
 class Stack:
-    """The web server and the controller on one database, on free loopback ports."""
+    """The web server and the controller on one database, on free loopback ports. Their logs:
+    ``var/test-logs/<test>-server.log`` and ``-controller.log`` under pytest (kept by CI,
+    tests/harness/logs.py), else ``workdir/server.log`` and ``workdir/controller.log``."""
 
     def __init__(self, database_url: str, workdir: Path) -> None:
         self.database_url = database_url
@@ -190,7 +195,7 @@ class Stack:
             "server",
             ["serve", "--port", str(self.server_port)],
             self.env,
-            workdir / "server.log",
+            log_file("server", workdir / "server.log"),
             self.base_url + "/login",
         )
         self.controller = AppProcess(
@@ -205,7 +210,7 @@ class Stack:
                 "replay",
             ],
             self.env,
-            workdir / "controller.log",
+            log_file("controller", workdir / "controller.log"),
             self.controller_url + "/state",
         )
 
@@ -874,8 +879,8 @@ class CrashConfig:
     aim_recording_every: int = 2
     down_s: float = 0.5
     settle_timeout_s: float = 30.0
-    steps: int = 60
-    step_period: float = 0.05
+    steps: int = FISTBUMP.steps
+    step_period: float = FISTBUMP.step_period
 
 
 @dataclass
@@ -1186,7 +1191,7 @@ def run_crash_loop(
         "tracebacks_in_logs": stack.log_count("Traceback"),
         "verify": verify_out,
         "final_problems": final_problems,
-        "logs": str(workdir),
+        "logs": str(stack.server.log.parent),
     }
     return CrashReport(
         backend="sqlite" if sqlite_file else "postgresql",

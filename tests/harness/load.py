@@ -56,6 +56,7 @@ from typing import Any
 import httpx
 import numpy as np
 
+from app.domain.tasks.fistbump import FISTBUMP
 from tests.harness.crash_loop import (
     DEFAULT_DATA,
     LOCKED,
@@ -97,8 +98,8 @@ class LoadConfig:
     sse: bool = True
     baseline: bool = True
     setup_steps: int = 2
-    steps: int = 60
-    step_period: float = 0.05
+    steps: int = FISTBUMP.steps
+    step_period: float = FISTBUMP.step_period
     seed: int = 0
 
 
@@ -515,7 +516,7 @@ def run_load_test(
         problems.append(f"integrity: {figures['integrity']}")
     if not loaded_eps:
         problems.append("no episode was recorded under load")
-    figures["logs"] = str(workdir)
+    figures["logs"] = str(stack.server.log.parent)  # tests/harness/logs.py
     return LoadReport(
         backend="sqlite" if sqlite_path(database_url) else "postgresql",
         config=asdict(config),
