@@ -13,7 +13,7 @@ $(VENV)/.run: pyproject.toml constraints.txt
 	$(PIPC) torch==2.13.0
 	$(PIPC) -e .
 	$(PIPC) --no-deps mediapipe==1.2.3
-	# The offline pose model, built once from the MediaPipe 0.10.21 wheel's TFLite files.
+	# The app runs MediaPipe 1.2.3, which ships no pose model; 0.10.21 (in a throw-away venv) only supplies its TFLite files.
 	$(PY) scripts/build_pose_model.py
 	touch $@
 
@@ -46,7 +46,7 @@ bench: setup-dev
 lint: setup-dev
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	# Type checks: strict for app.domain and app.storage ([tool.mypy] in pyproject.toml).
+	# Type checks: strict for app.domain, app.storage and app.services ([tool.mypy] in pyproject.toml).
 	$(VENV)/bin/mypy
 
 format: setup-dev

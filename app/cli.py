@@ -6,6 +6,8 @@ Errors a user can fix (a bad file, an unknown study) print one line to stderr an
 from __future__ import annotations
 
 import argparse
+import logging
+import re
 import sys
 import tarfile
 import tempfile
@@ -298,8 +300,33 @@ def cmd_end_sessions(args: argparse.Namespace) -> int:
     return 0
 
 
+FIRST_RUN_FILE = "first-run.txt"
+
+
+def first_run_box(lines: Sequence[str]) -> str:
+    """``lines`` framed, so the first-run password stands out from the log around it."""
+    width = max(len(x) for x in lines)
+    bar = "+" + "-" * (width + 2) + "+"
+    return "\n".join([bar, *(f"| {x.ljust(width)} |" for x in lines), bar])
+
+
+def _write_first_run(path: Path, text: str) -> bool:
+    """The first-run login, written once with mode 0600 (an existing file is left alone)."""
+    import os
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:
+        return False
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    return True
+
+
 def _demo_admin(db) -> None:
-    """A fresh demo database gets an admin with a random password, printed once."""
+    """A fresh demo database gets an admin with a random password: printed last, in a box,
+    and kept in APP_DATA_DIR/first-run.txt (0600) so it does not scroll away under the log."""
     import secrets
 
     from sqlalchemy import func, select
@@ -312,7 +339,16 @@ def _demo_admin(db) -> None:
             return
     password = secrets.token_urlsafe(12)
     create_user(db, "admin", password, "admin", actor="demo")
-    print(f"created user 'admin' with password {password} (log in at /login; change it)")
+    s = get_settings()
+    path = s.data_dir / FIRST_RUN_FILE
+    body = [
+        "First run: an admin account was created.",
+        "  user:     admin",
+        f"  password: {password}",
+        f"Log in at {s.public_url}/login and change it (Account page).",
+    ]
+    _write_first_run(path, "\n".join(body) + "\n")
+    print(first_run_box([*body, f"(also in {path}, readable by you only; delete it after)"]))
 
 
 def cmd_verify(args: argparse.Namespace) -> int:
@@ -341,17 +377,65 @@ def cmd_verify(args: argparse.Namespace) -> int:
     return 0
 
 
+# Routes the pages poll every second or two (and the live stream): one access-log line each
+# would bury everything else, the first-run box included. Other requests are still logged.
+QUIET_PATHS = (
+    re.compile(r"^/api/tablet/[^/ ]+/state$"),
+    re.compile(r"^/api/sessions/\d+/state$"),
+    re.compile(r"^/api/sessions/\d+$"),
+    re.compile(r"^/api/controller/(state|live)$"),
+    re.compile(r"^/api/bc/jobs/\d+$"),
+    re.compile(r"^/tablet/[^/ ]+/state$"),
+)
+
+
+class QuietPolling(logging.Filter):
+    """Drops uvicorn's access-log lines of successful GETs to the polling routes."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        args = record.args
+        if not isinstance(args, tuple) or len(args) < 5:
+            return True
+        method, path, status = args[1], str(args[2]).split("?", 1)[0], args[4]
+        if method != "GET" or not isinstance(status, int) or status >= 400:
+            return True
+        return not any(p.match(path) for p in QUIET_PATHS)
+
+
+def _serve_banner(web: str, controller: str, first_run: Path | None) -> str:
+    lines = [f"web app:    {web}", f"controller: {controller} (live view: {web}/controller)"]
+    if first_run is not None:
+        lines.append(f"first run: the admin password is in {first_run}")
+    return first_run_box(lines)
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     s = get_settings()
     proxies = [p.strip() for p in s.trusted_proxies.split(",") if p.strip()]
+    host, port = args.host or s.host, args.port or s.port
+    first_run = s.data_dir / FIRST_RUN_FILE
+    banner = _serve_banner(
+        f"http://{host}:{port}", s.controller_url, first_run if first_run.is_file() else None
+    )
+    print(banner, flush=True)
+
+    class Server(uvicorn.Server):
+        async def startup(self, sockets=None) -> None:  # type: ignore[no-untyped-def]
+            await super().startup(sockets)
+            # Again after uvicorn's own start-up lines: the last thing on screen.
+            print(banner, flush=True)
+
     # uvicorn believes X-Forwarded-For from 127.0.0.1 by default: a local client could then
     # rotate its address past the login back-off. Only configured proxies are believed.
-    uvicorn.run(
-        "app.main:app", host=args.host or s.host, port=args.port or s.port,
+    config = uvicorn.Config(
+        "app.main:app", host=host, port=port,
         proxy_headers=bool(proxies), forwarded_allow_ips=proxies or "",
     )  # fmt: skip
+    # After uvicorn.Config, which sets its loggers up.
+    logging.getLogger("uvicorn.access").addFilter(QuietPolling())
+    Server(config).run()
     return 0
 
 

@@ -32,16 +32,37 @@
     ctx.fillRect(w[0] - 4, w[1] - 4, 8, 8);
   }
 
+  // Numbers for the eye: 3 significant digits, never raw JSON.
+  function sig(x) {
+    if (x === null || x === undefined || !Number.isFinite(x)) return "-";
+    // At most 3 decimals too: a joint at 0.00012 rad reads 0.
+    return Math.abs(x) >= 1000 ? String(Math.round(x)) : String(Number(Number(x.toPrecision(3)).toFixed(3)) + 0);
+  }
+  const list = (xs) => (Array.isArray(xs) ? xs.map(sig).join(", ") : "-");
+  function lines(s) {
+    const t = s.timing || {};
+    const stage = (k) => (t[k] ? `${sig(t[k].p50)} / ${sig(t[k].p99)} ms` : "-");
+    const cam = s.browser_camera;
+    return [
+      `joints (rad): ${list(s.joints)}`,
+      `command (rad): ${list(s.command)}`,
+      `step time p50 / p99: ${stage("total")} (pose ${stage("pose")}, late ${stage("late")})`,
+      `late steps: ${s.late_steps ?? 0} this episode, ${s.late_steps_total ?? 0} since start`,
+      `pose: ${s.pose_source ?? "-"}, ${s.pose_ok ? "tracking" : "no pose"}` +
+        (cam && cam.last_frame_age_s != null ? `, newest frame ${sig(cam.last_frame_age_s)} s old` : ""),
+      s.last_error ? `last loop error: ${s.last_error.trim().split("\n").pop()}` : "",
+    ].filter(Boolean).join("\n");
+  }
+
   const source = new EventSource("/live");
   source.onmessage = (ev) => {
     const s = JSON.parse(ev.data);
     status.textContent =
       `${s.status} · mode ${s.mode ?? "-"} · step ${s.step ?? "-"} · episode ` +
-      `${s.episode_id ?? "-"} · health ${s.health}` + (s.estop ? " · E-STOP" : "");
+      `${s.episode_id ?? "-"} · health ${s.health}` + (s.estop ? " · E-STOP ENGAGED" : "");
+    status.className = s.estop ? "estopped" : "";
     draw(s.skeleton);
-    pre.textContent = JSON.stringify(
-      { joints: s.joints, command: s.command, timing: s.timing, late_steps: s.late_steps },
-      null, 1);
+    pre.textContent = lines(s);
   };
   source.onerror = () => { status.textContent = "disconnected (retrying)"; };
 })();

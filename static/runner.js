@@ -29,8 +29,6 @@ function render(v) {
     pause: !['paused', 'done', 'ended'].includes(k), resume: k === 'paused', redo: !!v.redo_target,
     skip: !!t && !['paused', 'ended'].includes(k), end_early: !['ended'].includes(k) && v.status !== 'completed'};
   for (const b of document.querySelectorAll('[data-act]')) b.hidden = !show[b.dataset.act];
-  const link = document.getElementById('tablet-link');
-  if (v.tablet_paired && !link.textContent) link.textContent = 'A tablet is paired with this session (pair again for a new link; the old one stops working).';
   const tbody = document.querySelector('#plan tbody');
   tbody.innerHTML = '';
   for (const s of v.plan.sections) for (const tr of s.trials) {
@@ -47,7 +45,7 @@ async function act(kind) {
   const t = view && view.step.trial;
   const key = t ? [t.section_position, t.trial_position] : null;
   try {
-    if (kind === 'record') { await api('POST', `/api/sessions/${sid}/record`); }
+    if (kind === 'record') { const r = await api('POST', `/api/sessions/${sid}/record`); panel.setTotal(r.request && r.request.steps); }
     else if (kind === 'stop') { await api('POST', '/api/controller/stop'); }
     else if (kind === 'open_questionnaire') { await api('POST', `/api/sessions/${sid}/open-questionnaire`); }
     else if (kind === 'open_rating') { await api('POST', `/api/sessions/${sid}/open-rating`, {episode_id: view.step.episode_id}); }
@@ -65,24 +63,24 @@ async function act(kind) {
   refresh();
 }
 document.addEventListener('click', (e) => { const b = e.target.closest('[data-act]'); if (b) act(b.dataset.act); });
-document.getElementById('estop').addEventListener('click', () => api('POST', '/api/controller/estop').catch(showError));
-document.getElementById('estop-release').addEventListener('click', () => api('POST', '/api/controller/estop/release').catch(showError));
-document.getElementById('pair').addEventListener('click', async () => {
-  try { const p = await api('POST', `/api/sessions/${sid}/tablet`);
-    document.getElementById('tablet-link').innerHTML = `<a id="tablet-url" href="${p.url}">${p.url}</a>`;
-    document.getElementById('qr').innerHTML = p.qr_svg; } catch (e) { showError(e); }
-});
-document.getElementById('unpair').addEventListener('click', () => api('DELETE', `/api/sessions/${sid}/tablet`).then(() => {
-  document.getElementById('tablet-link').textContent = 'revoked'; document.getElementById('qr').innerHTML = ''; }).catch(showError));
+document.getElementById('estop').addEventListener('click', () => api('POST', '/api/controller/estop')
+  .then(() => { document.getElementById('estop-banner').hidden = false; }).catch(showError));
+// A release clears what the stop left on screen (its banner, the refusals it caused).
+const released = () => { document.getElementById('estop-banner').hidden = true; showError(null); };
+document.getElementById('estop-release').addEventListener('click', () => api('POST', '/api/controller/estop/release')
+  .then(released).catch(showError));
+// The tablet's pairing block (link, QR code, connected indicator): static/tablet_pairing.js.
 
+const panel = window.RobotPanel(document.getElementById('live'), {onRelease: released});
 const live = new EventSource('/api/controller/live');
 live.onmessage = (m) => {
-  try { const s = JSON.parse(m.data);
-    document.getElementById('ctl-status').textContent = `controller: ${s.status}${s.estop ? ' (E-STOP)' : ''}`;
-    document.getElementById('live').textContent = JSON.stringify({status: s.status, step: s.step, joints: s.joints, skeleton: s.skeleton, timing: s.timing}, null, 1);
-    if (s.status !== (live.last || s.status)) refresh();
-    live.last = s.status;
-  } catch (e) { /* ignore a partial message */ }
+  let s;
+  try { s = JSON.parse(m.data); } catch (e) { return; /* a partial message */ }
+  document.getElementById('ctl-status').textContent = `controller: ${s.status}${s.estop ? ' (E-STOP)' : ''}`;
+  panel.update(s);
+  if (s.status !== (live.last || s.status)) refresh();
+  live.last = s.status;
 };
+live.onerror = () => { document.getElementById('ctl-status').textContent = 'controller: not reachable (retrying)'; };
 setInterval(refresh, 1500);
 refresh();

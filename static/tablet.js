@@ -1,29 +1,81 @@
-// The tablet: locked until the experimenter opens a rating; one answer per opened rating.
+// The tablet: locked until the experimenter opens a rating; the answer just given can be changed
+// until the experimenter moves on (each change is stored as a new row superseding the last).
 // Each answer gets its own request id; a retry after a dropped connection resends the same id,
-// so the server stores it once.
+// so the server stores it once. The page also shows a guided trial's instruction, a closing
+// screen when the session is over, a banner while the server cannot be reached, and says so in
+// words when its link was revoked (the experimenter paired again or unpaired).
 const token = document.body.dataset.token;
 const $ = (id) => document.getElementById(id);
-let current = null;   // {episode_id, item}
+const SCREENS = ['locked', 'instruction', 'form', 'questionnaire', 'saved', 'finished', 'unpaired'];
+const POLL_MS = 700;
+const UNPAIRED_POLL_MS = 5000;
+let screen = 'locked';
+let current = null;   // the rating on the form: {episode_id, item, change}
 let pending = null;   // {value, client_request_id, episode_id}
+let answered = null;  // the answer on the saved screen: {episode_id, item, value}
+let failures = 0;
+let unpaired = false;
 
-function show(id) { for (const s of ['locked', 'form', 'questionnaire', 'saved']) $(s).hidden = s !== id; }
+function show(id) { screen = id; for (const s of SCREENS) $(s).hidden = s !== id; }
 function newId() { return (crypto.randomUUID ? crypto.randomUUID() : String(Date.now()) + Math.random()).replace(/[^A-Za-z0-9_-]/g, ''); }
+function offline(down) {
+  failures = down ? failures + 1 : 0;
+  // One lost poll is a blip; two in a row (about 1.5 s) is worth telling the participant.
+  $('offline').hidden = failures < 2;
+}
+
+function openForm(s, change, value) {
+  current = {episode_id: s.episode_id, item: s.item, change};
+  if (s.question) $('question').textContent = s.question;
+  for (const b of document.querySelectorAll('.choice')) {
+    b.disabled = false; b.setAttribute('aria-checked', String(change && Number(b.dataset.value) === value));
+  }
+  $('status').textContent = change ? `Your answer is ${value}: tap another number to change it.` : '';
+  show('form');
+}
+
+function showSaved(s, value, changeable) {
+  answered = {episode_id: s.episode_id, item: s.item, question: s.question, value};
+  $('saved-value').textContent = value;
+  $('change').hidden = !changeable; $('change-note').hidden = !changeable;
+  show('saved');
+}
 
 async function poll() {
-  if (pending) return;
-  try {
-    const r = await fetch(`/api/tablet/${token}/state`, {cache: 'no-store'});
-    if (!r.ok) { $('status').textContent = 'This tablet is not paired (ask the experimenter).'; return; }
-    const s = await r.json();
-    if (s.open && s.questionnaire) { showItem(s); return; }
-    if (s.open && (!current || current.episode_id !== s.episode_id)) {
-      current = s; $('question').textContent = s.question;
-      for (const b of document.querySelectorAll('.choice')) { b.disabled = false; b.setAttribute('aria-checked', 'false'); }
-      $('status').textContent = ''; show('form');
-    } else if (!s.open && !pending && !qPending && ($('form').hidden === false || $('questionnaire').hidden === false)) {
-      current = null; qItem = null; show('locked');
+  if (pending || qPending) return;
+  let r;
+  // A server that accepts but never answers counts as unreachable too.
+  const abort = new AbortController();
+  const timer = setTimeout(() => abort.abort(), 5000);
+  try { r = await fetch(`/api/tablet/${token}/state`, {cache: 'no-store', signal: abort.signal}); }
+  catch (e) { offline(true); return; }
+  finally { clearTimeout(timer); }
+  if (r.status === 404) {
+    offline(false); unpaired = true; current = null; answered = null; show('unpaired'); return;
+  }
+  if (!r.ok) { offline(true); return; }
+  offline(false);
+  let s;
+  try { s = await r.json(); } catch (e) { return; }
+  if (pending || qPending) return;
+  if (s.open && s.questionnaire) { current = null; showItem(s); return; }
+  qItem = null;
+  if (s.open) {
+    if (screen !== 'form' || !current || current.episode_id !== s.episode_id || current.change) openForm(s, false, null);
+    return;
+  }
+  if (s.answer) {
+    // The answer just given may still be changed: keep the form while changing it.
+    if (screen === 'form' && current && current.change && current.episode_id === s.episode_id) return;
+    if (screen !== 'saved' || !answered || answered.value !== s.answer.value || $('change').hidden) {
+      current = null; showSaved(s, s.answer.value, true);
     }
-  } catch (e) { /* offline: try again on the next tick */ }
+    return;
+  }
+  current = null; answered = null;
+  if (s.finished) { show('finished'); return; }
+  if (s.instruction) { $('instruction-text').textContent = s.instruction; show('instruction'); return; }
+  if (screen !== 'locked') { show('locked'); }
 }
 
 async function send() {
@@ -31,24 +83,36 @@ async function send() {
     try {
       const r = await fetch(`/api/tablet/${token}/ratings`, {
         method: 'POST', headers: {'Content-Type': 'application/json'}, body: JSON.stringify(pending)});
+      $('offline').hidden = true; failures = 0;
       if (r.ok) {
         const body = await r.json();
-        $('saved-value').textContent = body.value; pending = null; current = null; show('saved');
-        setTimeout(() => { if (!current) show('locked'); }, 4000);
+        const shown = current || {episode_id: pending.episode_id, item: body.item};
+        pending = null; current = null;
+        showSaved({...shown, question: $('question').textContent}, body.value, true);
         return;
       }
       const err = await r.json().catch(() => ({detail: r.statusText}));
-      $('status').textContent = err.detail; pending = null;
-      for (const b of document.querySelectorAll('.choice')) b.disabled = false;
+      const detail = r.status === 404 ? 'This tablet was unpaired; ask the experimenter for the new link.' : err.detail;
+      const wasChange = current && current.change;
+      pending = null;
+      if (wasChange) {
+        // Too late to change (the experimenter moved on): say so where the participant looks next.
+        current = null; $('locked-note').textContent = detail; show('locked');
+      } else {
+        $('status').textContent = detail;
+        for (const b of document.querySelectorAll('.choice')) b.disabled = false;
+      }
       return;
     } catch (e) {
       $('status').textContent = 'Connection lost — retrying…';
+      offline(true);
       await new Promise((res) => setTimeout(res, 1000));
     }
   }
 }
 
-// End-of-session questionnaire: one item per screen, each answer stored once.
+// End-of-session questionnaire: one item per screen; an item answered again while the
+// questionnaire is open replaces the earlier answer (kept as a superseded row).
 let qItem = null;
 let qPending = null;
 function showItem(s) {
@@ -56,7 +120,7 @@ function showItem(s) {
   const items = s.questionnaire.flatMap((b) => b.items.map((it) => ({...it, title: b.title, min: b.scale_min, max: b.scale_max})));
   const todo = items.filter((it) => !s.answered.includes(it.id));
   if (!todo.length) { show('locked'); return; }
-  if (qItem && qItem.id === todo[0].id) return;
+  if (qItem && qItem.id === todo[0].id && screen === 'questionnaire') return;
   qItem = todo[0];
   $('q-title').textContent = qItem.title;
   $('q-left').textContent = qItem.left; $('q-right').textContent = qItem.right;
@@ -68,14 +132,19 @@ async function sendAnswer() {
   while (qPending) {
     try {
       const r = await fetch(`/api/tablet/${token}/answers`, {method: 'POST', headers: {'Content-Type': 'application/json'}, body: JSON.stringify(qPending)});
+      $('offline').hidden = true; failures = 0;
       const body = await r.json().catch(() => ({}));
       if (!r.ok) $('q-status').textContent = body.detail || r.statusText;
       qPending = null; qItem = null; poll(); return;
-    } catch (e) { $('q-status').textContent = 'Connection lost — retrying…'; await new Promise((res) => setTimeout(res, 1000)); }
+    } catch (e) { $('q-status').textContent = 'Connection lost — retrying…'; offline(true); await new Promise((res) => setTimeout(res, 1000)); }
   }
 }
 
 document.addEventListener('click', (e) => {
+  if (e.target.closest('#change')) {
+    if (answered && !pending) openForm(answered, true, answered.value);
+    return;
+  }
   const q = e.target.closest('.q-choice');
   if (q) {
     if (!qItem || qPending) return;
@@ -90,7 +159,12 @@ document.addEventListener('click', (e) => {
   for (const o of document.querySelectorAll('.choice')) { o.disabled = true; o.setAttribute('aria-checked', String(o === b)); }
   pending = {value: Number(b.dataset.value), client_request_id: newId(), episode_id: current.episode_id};
   $('status').textContent = 'Saving…';
+  $('locked-note').textContent = '';
   send();
 });
-setInterval(poll, 700);
-poll();
+
+async function loop() {
+  await poll();
+  setTimeout(loop, unpaired ? UNPAIRED_POLL_MS : POLL_MS);
+}
+loop();

@@ -98,13 +98,14 @@ def pg_server():
         shutil.rmtree(d, ignore_errors=True)
 
 
-def new_pg_database(server: str) -> str:
+def new_pg_database(server: str, template: str | None = None) -> str:
+    """A new database on ``server``: empty, or a copy of the database named ``template``."""
     import psycopg
 
     name = "t_" + secrets.token_hex(6)
     dsn = server.replace("postgresql+psycopg://", "postgresql://") + "/postgres"
     with psycopg.connect(dsn, autocommit=True) as conn:
-        conn.execute(f"CREATE DATABASE {name}")
+        conn.execute(f"CREATE DATABASE {name}" + (f" TEMPLATE {template}" if template else ""))
     return f"{server}/{name}"
 
 
@@ -115,51 +116,101 @@ def _migrated(url: str):
     return Database(url)
 
 
+def _shared_template(tmp_path_factory, name: str, build) -> Path:
+    """A SQLite file ``build(path)`` makes once per run: under xdist by the first worker to ask
+    (the others wait for it on a lock, then copy the same file), else once in this process.
+    Tests never open it, only copies of it (a file copy is the same database)."""
+    import fcntl
+
+    # Under xdist each worker's basetemp is popen-gwN inside this run's own folder.
+    shared = os.environ.get("PYTEST_XDIST_WORKER") is not None
+    root = tmp_path_factory.getbasetemp().parent if shared else tmp_path_factory.getbasetemp()
+    path = root / "templates" / name
+    path.parent.mkdir(exist_ok=True)
+    with open(path.parent / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not path.is_file():
+            part = path.parent / f"building-{name}"
+            for left in part.parent.glob(f"{part.name}*"):  # a failed build's leftovers
+                left.unlink()
+            build(part)
+            part.rename(path)
+    return path
+
+
+def _build_migrated(path: Path) -> None:
+    _migrated(f"sqlite:///{path}").dispose()
+
+
+@pytest.fixture(scope="session")
+def migrated_sqlite_template(tmp_path_factory) -> Path:
+    """An empty SQLite file migrated to head (Alembic), once per run; ``db`` and ``any_db``
+    give each test a copy of it instead of running every migration again per test."""
+    return _shared_template(tmp_path_factory, "migrated.db", _build_migrated)
+
+
+def _copy_of(template: Path, url: str):
+    from app.storage.db import Database
+
+    shutil.copyfile(template, url.removeprefix("sqlite:///"))
+    return Database(url)
+
+
 @pytest.fixture
 def sqlite_url(tmp_path) -> str:
     return f"sqlite:///{tmp_path / 'test.db'}"
 
 
 @pytest.fixture
-def db(sqlite_url):
-    """An empty, migrated SQLite database file."""
-    d = _migrated(sqlite_url)
+def db(sqlite_url, migrated_sqlite_template):
+    """An empty, migrated SQLite database file (a copy of the migrated template)."""
+    d = _copy_of(migrated_sqlite_template, sqlite_url)
     yield d
     d.dispose()
 
 
+@pytest.fixture(scope="session")
+def migrated_pg_template(pg_server) -> str:
+    """The name of an empty PostgreSQL database migrated to head, once per session; ``any_db``
+    makes each test's database from it (CREATE DATABASE ... TEMPLATE)."""
+    url = new_pg_database(pg_server)
+    _migrated(url).dispose()  # no connection may stay open to a template
+    return url.rsplit("/", 1)[1]
+
+
 @pytest.fixture(params=["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)])
 def any_db(request, tmp_path):
-    """An empty, migrated database on each backend."""
+    """An empty, migrated database on each backend (a copy of the migrated template)."""
     if request.param == "sqlite":
-        url = f"sqlite:///{tmp_path / 'test.db'}"
+        template = request.getfixturevalue("migrated_sqlite_template")
+        d = _copy_of(template, f"sqlite:///{tmp_path / 'test.db'}")
     else:
-        url = new_pg_database(request.getfixturevalue("pg_server"))
-    d = _migrated(url)
+        from app.storage.db import Database
+
+        template = request.getfixturevalue("migrated_pg_template")
+        d = Database(new_pg_database(request.getfixturevalue("pg_server"), template))
     yield d
     d.dispose()
 
 
 @pytest.fixture(scope="session")
 def imported_sqlite_template(tmp_path_factory, published_dir) -> Path:
-    """A SQLite file holding the whole published data set, imported once per session."""
+    """A SQLite file holding the whole published data set, imported once per run (shared by
+    the xdist workers). Copy it, never open it: tests that write need their own copy."""
     from app.services.importer import import_published
 
-    path = tmp_path_factory.mktemp("template") / "published.db"
-    d = _migrated(f"sqlite:///{path}")
-    import_published(d, published_dir)
-    d.dispose()
-    return path
+    def build(path: Path) -> None:
+        d = _migrated(f"sqlite:///{path}")
+        import_published(d, published_dir)
+        d.dispose()
+
+    return _shared_template(tmp_path_factory, "published.db", build)
 
 
 @pytest.fixture
 def imported_db(imported_sqlite_template, tmp_path):
     """A private copy of the imported published data set (SQLite), safe to write to."""
-    from app.storage.db import Database
-
-    path = tmp_path / "published.db"
-    shutil.copy(imported_sqlite_template, path)
-    d = Database(f"sqlite:///{path}")
+    d = _copy_of(imported_sqlite_template, f"sqlite:///{tmp_path / 'published.db'}")
     yield d
     d.dispose()
 

@@ -68,6 +68,8 @@ STUDY_SCOPED: dict[tuple[str, str], str] = {
     ("POST", "/api/sessions/{session_id}/actions"): "experimenter",
     ("POST", "/api/sessions/{session_id}/record"): "experimenter",
     ("POST", "/api/sessions/{session_id}/tablet"): "experimenter",
+    # The live link is a credential: shown to who may pair, not to viewers.
+    ("GET", "/api/sessions/{session_id}/tablet"): "experimenter",
     ("DELETE", "/api/sessions/{session_id}/tablet"): "experimenter",
     ("POST", "/api/sessions/{session_id}/open-rating"): "experimenter",
     ("POST", "/api/sessions/{session_id}/open-questionnaire"): "experimenter",
@@ -75,6 +77,7 @@ STUDY_SCOPED: dict[tuple[str, str], str] = {
     ("GET", "/api/bc/jobs/{job_id}"): "viewer",
     ("POST", "/api/bc/jobs/{job_id}/cancel"): "train",
     ("POST", "/api/bc/jobs/{job_id}/retry"): "train",
+    ("PATCH", "/api/bc/models/{model_id}"): "train",  # name, note, archive: as its job's
     # pages
     ("GET", "/studies/{study_id}"): "viewer",
     ("GET", "/studies/{study_id}/results"): "viewer",
@@ -139,6 +142,7 @@ class Target:
     job_id: int
     user_id: int  # a member the owner may remove
     published: bool
+    model_id: int = 0  # the model of job_id
 
     def path(self, template: str) -> str:
         return template.format(
@@ -148,6 +152,7 @@ class Target:
             participant_id=self.participant_id,
             job_id=self.job_id,
             user_id=self.user_id,
+            model_id=self.model_id,
         )
 
 
@@ -275,6 +280,9 @@ def world(imported_sqlite_template, tmp_path_factory) -> Iterator[World]:
         user_id=user_id(db, STRANGER),
         published=True,
     )
+    with db.read() as s:
+        for t in (mine, published):
+            t.model_id = s.scalar(select(BCModel.id).where(BCModel.job_id == t.job_id))
     yield World(db, app, clients, mine, published)
     for c in clients.values():
         c.close()
@@ -306,6 +314,7 @@ def _body(method: str, path: str, t: Target) -> dict[str, Any]:
         },
         # An evaluation study has no natural demonstrations: refused (422) before any training
         # process could start.
+        ("PATCH", "/api/bc/models/{model_id}"): lambda: {"json": {"note": f"checked {n}"}},
         ("POST", "/api/bc/jobs"): lambda: {
             "json": {"study_id": t.study_id, "datasets": ["natural"], "seeds": [0], "epochs": 1}
         },

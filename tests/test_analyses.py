@@ -20,10 +20,16 @@ def _sid(db, kind):
 
 
 @pytest.fixture(scope="module")
-def results(imported_sqlite_template):
+def results(imported_sqlite_template, tmp_path_factory):
+    import shutil
+
     from app.storage.db import Database
 
-    db = Database(f"sqlite:///{imported_sqlite_template}")
+    # A copy: the template is shared by every test of the run (and by the xdist workers), so no
+    # test opens it, lest something it writes (a cached result) reach the others' copies.
+    path = tmp_path_factory.mktemp("analyses") / "published.db"
+    shutil.copyfile(imported_sqlite_template, path)
+    db = Database(f"sqlite:///{path}")
     st = AnalysisSettings()
     out = {
         "hbf": hbf_selection(db, _sid(db, "hbf_collection"), st),

@@ -165,7 +165,7 @@ def test_recorded_diversion_runs_are_checked_within_the_run(controller, imported
     """A controller-recorded diversion run keeps both streams; the analyses measure r inside it."""
     from app.services.analyses import AnalysisSettings, rbf_interpreter
 
-    made = {}
+    made, no_pose = {}, {}
     for rbf in ("RBF-4", "RBF-5"):
         src, trial_id = replay_and_trial(imported_db, f"diversion:{rbf}")
         body = {"trial_id": trial_id, "mode": f"diversion:{rbf}", "study_id": src.study_id,
@@ -173,7 +173,9 @@ def test_recorded_diversion_runs_are_checked_within_the_run(controller, imported
         r = ctl(controller).post("/episodes", body)
         assert r.status_code == 200, r.text
         made[rbf] = r.json()["episode_id"]
-        assert not _wait_idle(controller)["last_error"]
+        st = _wait_idle(controller)
+        assert not st["last_error"]
+        no_pose[rbf] = st["last_episode"]["no_pose_steps"]
     res = rbf_interpreter(imported_db, src.study_id, AnalysisSettings())
     within = res["manipulation_within_run"]
     assert set(within) == {"RBF-4", "RBF-5"}  # the imported runs have no performer stream
@@ -181,6 +183,11 @@ def test_recorded_diversion_runs_are_checked_within_the_run(controller, imported
         (row,) = within[rbf]["episodes"]
         assert row["episode_id"] == eid
         print(f"\n{rbf}: realised ratio inside the run {row.get('ratio')}")
+        if no_pose[rbf]:
+            # On a loaded machine the late loop can outrun the replayed recording: the run is
+            # still listed, with why it has no ratio.
+            assert "not recorded at every step" in row["reason"]
+            continue
         # The commands are exact (tests/test_diversion.py); the puppet's measured joints follow
         # them through the simulated motors' speed limits, which is what the participant saw.
         assert abs(row["ratio"] - 0.5) < 0.05

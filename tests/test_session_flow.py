@@ -4,11 +4,13 @@ end early, breaks, and a property test over random action sequences."""
 
 from __future__ import annotations
 
+import functools
 import itertools
+import math
 from collections import Counter
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import given, note, settings
 from hypothesis import strategies as hs
 
 from app.domain import counterbalance as cb
@@ -560,19 +562,43 @@ LIKELY = {
 }
 
 
-@hs.composite
+# One draw per action from a strategy built once per shape of the choice (the step's kind and
+# how many trials, episode ids and sections there are to pick from), each field one flat
+# sampled_from: building hypothesis strategies anew for each of the thousands of draws, and
+# hs.data()'s cost per draw and per nested one_of, were most of this test's time. The odds are
+# those of the nested one_of strategies they replace (each branch of a one_of equally likely,
+# then each element of it): the kind is one of the likely kinds at the step, redo/skip, or any
+# kind at all, a third each; the trial, episode and section are the likely one (None here) half
+# the time, else any of them.
+def _evenly(*branches: tuple) -> hs.SearchStrategy:
+    """Like one_of(sampled_from(b) for b in branches), as one flat draw (shrinks the same way,
+    to the first element of the first branch)."""
+    n = math.lcm(*(len(b) for b in branches))
+    return hs.sampled_from([x for b in branches for x in b * (n // len(b))])
+
+
+@functools.cache
+def _choices(step_kind: str, n_keys: int, n_ids: int, n_sections: int) -> hs.SearchStrategy:
+    return hs.tuples(
+        _evenly(LIKELY[step_kind], ("redo", "skip"), ACTION_KINDS),
+        _evenly((None,), tuple(range(n_keys))),
+        _evenly((None,), tuple(range(n_ids))),
+        hs.sampled_from([None, "", "tracking lost", "tracking lost"]),
+        hs.sampled_from([None, "v1", "v1"]),
+        hs.sampled_from([False, False, True]),
+        _evenly((None,), tuple(range(n_sections))),
+    )
+
+
 def _action(draw, plan: SessionPlan, facts: SessionFacts, next_id: int) -> Action:
     step = next_step(plan, facts)
     keys = [t.key for t in plan.trials]
     trial = step.trial.key if step.trial else keys[0]
     target = redo_target(plan, facts)
     ids = sorted(facts.episode_ids()) + [next_id]
-    kind = draw(
-        hs.one_of(
-            hs.sampled_from(LIKELY[step.kind]),
-            hs.sampled_from(("redo", "skip")),
-            hs.sampled_from(ACTION_KINDS),
-        )
+    positions = [s.position for s in plan.sections]
+    kind, i_trial, i_id, reason, consent_version, incomplete, i_section = draw(
+        _choices(step.kind, len(keys), len(ids), len(positions))
     )
     if kind == "rate" and step.episode_id is not None:
         best = step.episode_id
@@ -582,17 +608,14 @@ def _action(draw, plan: SessionPlan, facts: SessionFacts, next_id: int) -> Actio
         best = next_id
     return Action(
         kind=kind,
-        trial=draw(hs.one_of(hs.just(trial), hs.sampled_from(keys))),
-        episode_id=draw(hs.one_of(hs.just(best), hs.sampled_from(ids))),
-        reason=draw(hs.sampled_from([None, "", "tracking lost", "tracking lost"])),
-        consent_version=draw(hs.sampled_from([None, "v1", "v1"])),
-        incomplete=draw(hs.sampled_from([False, False, True])),
-        section_position=draw(
-            hs.one_of(
-                hs.just(step.section_position or 1),
-                hs.sampled_from([s.position for s in plan.sections]),
-            )
-        ),
+        trial=trial if i_trial is None else keys[i_trial],
+        episode_id=best if i_id is None else ids[i_id],
+        reason=reason,
+        consent_version=consent_version,
+        incomplete=incomplete,
+        section_position=(step.section_position or 1)
+        if i_section is None
+        else positions[i_section],
     )
 
 
@@ -649,7 +672,8 @@ def test_random_valid_actions_keep_the_flow_sound(kind: str, data) -> None:
     facts = SessionFacts()
     next_id = 1
     for _ in range(data.draw(hs.integers(0, 60))):
-        action = data.draw(_action(plan, facts, next_id))
+        action = _action(data.draw, plan, facts, next_id)
+        note(action)  # a failing example lists its actions, not just the raw draws
         try:
             validate_action(plan, facts, action)
         except FlowError as e:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 
@@ -245,7 +246,10 @@ def test_power_block_in_paired_test() -> None:
 
 
 @pytest.mark.slow
-def test_holm_matches_statsmodels() -> None:
+def test_holm_matches_statsmodels(monkeypatch) -> None:
+    # statsmodels' holm branch ends with a gc.collect() that has no part in its result; in a
+    # test process holding the published data set it took seconds a call. Skip just that.
+    monkeypatch.setattr(gc, "collect", lambda generation=2: 0)
     rng = np.random.default_rng(5)
     for _ in range(20):
         m = int(rng.integers(1, 9))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import zipfile
 
 import pytest
@@ -153,18 +154,47 @@ TAMPER = [
 ]
 
 
-@pytest.mark.parametrize("case", TAMPER, ids=[c[0] for c in TAMPER])
-@pytest.mark.slow
-def test_verify_names_each_kind_of_tampered_row(
-    imported_db, client_for, monkeypatch, capsys, tmp_path, case
-):
-    _, statements, expected = case
-    monkeypatch.setenv("APP_DATA_DIR", str(tmp_path / "var"))
-    _, infos = _rated_db(imported_db, client_for)
-    with imported_db.read() as s:
-        from app.storage.models import Rating
+@pytest.fixture(scope="module")
+def rated_and_verified(imported_sqlite_template, tmp_path_factory):
+    """Each tampering case's starting point, made once: the rated database, verified intact
+    (so its head is written down in its data folder), then closed. A case copies the database
+    file and the data folder (the same bytes each time) and tampers with its copy; making and
+    verifying this state again per case was most of these tests' time. (folder, ids)"""
+    import io
+    import shutil
 
-        ids = dict(s.execute(select(Rating.client_request_id, Rating.id)).all())
+    from app.storage.db import Database
+    from app.storage.models import Rating
+
+    d = tmp_path_factory.mktemp("rated")
+    shutil.copyfile(imported_sqlite_template, d / "published.db")
+    database = Database(f"sqlite:///{d / 'published.db'}")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("APP_DATA_DIR", str(d / "var"))
+        mp.setenv("APP_DATABASE_URL", database.url)
+        get_settings.cache_clear()
+        try:
+            with _client_for(d) as client_for:
+                _, infos = _rated_db(database, client_for)
+            with database.read() as s:
+                ids = dict(s.execute(select(Rating.client_request_id, Rating.id)).all())
+            out = io.StringIO()
+            with contextlib.redirect_stdout(out):
+                rc = main(["verify"])
+            assert rc == 0 and "audit chain intact" in out.getvalue(), out.getvalue()
+        finally:
+            get_settings.cache_clear()
+    database.dispose()
+    # The verify's own engine may still hold an idle connection: write the WAL into the file
+    # so that a copy of the file alone is the whole database.
+    import sqlite3
+
+    con = sqlite3.connect(d / "published.db")
+    try:
+        busy, _, _ = con.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
+    finally:
+        con.close()
+    assert busy == 0
     fmt = {
         "r0": ids["tamper-0000"],
         "r1": ids["tamper-0001"],
@@ -172,10 +202,56 @@ def test_verify_names_each_kind_of_tampered_row(
         "e1": infos[1].id,
         "s0": infos[0].session_id,
     }
-    rc, out, _ = _run(monkeypatch, imported_db, capsys)
-    assert rc == 0, out
-    _sql(imported_db, *(st.format(**fmt) for st in statements))
-    rc, _, err = _run(monkeypatch, imported_db, capsys)
+    return d, fmt
+
+
+@contextlib.contextmanager
+def _client_for(folder):
+    """conftest's client_for, outside a test (for a module fixture)."""
+    from fastapi.testclient import TestClient
+
+    from app.config import Settings
+    from app.main import create_app
+    from tests.conftest import login
+
+    clients = []
+
+    def make(database, role="experimenter"):
+        settings = Settings(env="test", database_url=database.url, data_dir=folder / "var")
+        c = TestClient(create_app(settings, database))
+        login(c, database, username=f"test-{role}", role=role)
+        clients.append(c)
+        return c
+
+    try:
+        yield make
+    finally:
+        for c in clients:
+            c.close()
+
+
+@pytest.mark.parametrize("case", TAMPER, ids=[c[0] for c in TAMPER])
+@pytest.mark.slow
+def test_verify_names_each_kind_of_tampered_row(
+    rated_and_verified, monkeypatch, capsys, tmp_path, case
+):
+    """From the rated database, verified intact (rated_and_verified), one kind of tampering
+    with its rows is named by the next verify."""
+    import shutil
+
+    from app.storage.db import Database
+
+    _, statements, expected = case
+    folder, fmt = rated_and_verified
+    shutil.copyfile(folder / "published.db", tmp_path / "published.db")
+    shutil.copytree(folder / "var", tmp_path / "var")
+    monkeypatch.setenv("APP_DATA_DIR", str(tmp_path / "var"))
+    database = Database(f"sqlite:///{tmp_path / 'published.db'}")
+    try:
+        _sql(database, *(st.format(**fmt) for st in statements))
+        rc, _, err = _run(monkeypatch, database, capsys)
+    finally:
+        database.dispose()
     assert rc == 2 and expected.format(**fmt) in err, err
 
 

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 import torch
@@ -132,7 +133,7 @@ def build_dataset(
     if episode_ids is not None and len(episode_ids) != len(episodes):
         raise ValueError("episode_ids needs one id per episode")
     parts, ep_idx, step_idx = [], [], []
-    state_dim = None
+    state_dim: int | None = None
     for i, arrays in enumerate(episodes):
         s, a, t = episode_pairs(arrays, window, label_offset, pad, observation_key, action_key)
         if state_dim is None:
@@ -145,7 +146,7 @@ def build_dataset(
     data = torch.from_numpy(np.concatenate(parts).astype(np.float32))
     return BCDataset(
         data=data,
-        state_dim=int(state_dim),
+        state_dim=int(cast(int, state_dim)),  # set by the first of the (non-empty) episodes
         episode=torch.from_numpy(np.concatenate(ep_idx).astype(np.int64)),
         step=torch.from_numpy(np.concatenate(step_idx).astype(np.int64)),
         window=window,

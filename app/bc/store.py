@@ -6,7 +6,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from app.bc.policy import load_policy
+from app.bc.policy import LoadedPolicy, load_policy
 from app.storage.db import Database
 from app.storage.models import BCModel
 
@@ -23,7 +23,7 @@ def model_path(row: BCModel) -> Path:
     return Path(row.path)
 
 
-def load_model(db: Database, model_id: int):
+def load_model(db: Database, model_id: int) -> LoadedPolicy:
     with db.read() as s:
         row = s.get(BCModel, model_id)
         if row is None:

@@ -314,6 +314,7 @@ class _StackedGroup:
 
     def _adam(self, active: list[int]) -> None:
         c = self.config
+        sel: tuple[list[torch.Tensor], ...]
         if len(active) == self.k:
             sel = (self.rows, self.grad_rows, self.avg_rows, self.sq_rows, self.adam_steps)
         else:

@@ -18,10 +18,11 @@ import math
 import re
 import threading
 from collections import Counter, defaultdict
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from functools import cache
 from itertools import combinations
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 from sqlalchemy import func, select
@@ -31,7 +32,7 @@ from app.domain.features import DiversionPair, manipulation_check, normalise
 from app.domain.laplacian import laplacian_score, select_representative
 from app.domain.segmentation import segment
 from app.domain.tasks import get_task
-from app.domain.tasks.base import FeatureDef, FeatureValue, Task
+from app.domain.tasks.base import Arrays, FeatureDef, FeatureValue, Task
 from app.storage import repo
 from app.storage.db import Database
 from app.storage.models import STEP_ARRAYS, AuditEvent, Episode, Rating, Study
@@ -75,6 +76,12 @@ class AnalysisSettings:
 class LoadedEpisode:
     info: repo.EpisodeInfo
     arrays: dict[str, np.ndarray | None]
+
+    @property
+    def feature_arrays(self) -> Arrays:
+        """``arrays`` as a feature takes them: those of ``_total_task`` also take an array that
+        is None (not recorded at every step), and give an undefined value for it."""
+        return cast(Arrays, self.arrays)
 
     @property
     def participant(self) -> str:
@@ -160,7 +167,7 @@ def _total_task(task_name: str) -> Task:
     )
 
 
-def _task_params(task_name: str, settings: AnalysisSettings):
+def _task_params(task_name: str, settings: AnalysisSettings) -> tuple[Task, Any]:
     task = _total_task(task_name)
     params = task.default_params
     if hasattr(params, "censored"):
@@ -174,7 +181,7 @@ def _scaled(params: Any, scale: float) -> Any:
     if scale == 1.0 or not hasattr(params, "human"):
         return params
 
-    def seg(s):
+    def seg(s: Any) -> Any:
         return replace(
             s,
             still_speed=s.still_speed * scale,
@@ -247,7 +254,7 @@ def episode_segmentation(arrays: dict[str, Any], task_name: str = "fistbump") ->
         {"id": f.id, "kind": f.kind, "name": f.name, **f.compute(arrays, params).to_dict()}
         for f in task.hbfs + task.rbfs
     ]
-    return _clean({"hands": hands, "features": features, "params": params.to_dict()})
+    return _clean_dict({"hands": hands, "features": features, "params": params.to_dict()})
 
 
 def _clean(x: Any) -> Any:
@@ -265,6 +272,10 @@ def _clean(x: Any) -> Any:
     return x
 
 
+def _clean_dict(x: dict[str, Any]) -> dict[str, Any]:
+    return cast(dict[str, Any], _clean(x))  # _clean keeps a dict a dict
+
+
 # -- Module 1 ---------------------------------------------------------------------------------
 
 
@@ -275,7 +286,7 @@ def hbf_selection(db: Database, study_id: int, settings: AnalysisSettings) -> di
     natural = [e for e in data.episodes if e.info.condition == "natural"]
     rows, table = [], []
     for e in natural:
-        values = {fid: task.feature(fid).compute(e.arrays, params) for fid in hbf_ids}
+        values = {fid: task.feature(fid).compute(e.feature_arrays, params) for fid in hbf_ids}
         rows.append([np.nan if v.value is None else v.value for v in values.values()])
         table.append(
             {
@@ -288,7 +299,7 @@ def hbf_selection(db: Database, study_id: int, settings: AnalysisSettings) -> di
     X = np.asarray(rows, dtype=np.float64).reshape(len(rows), len(hbf_ids))
     undefined = {fid: int(np.isnan(X[:, j]).sum()) for j, fid in enumerate(hbf_ids)}
     hbf_status = {
-        fid: status_counts([task.feature(fid).compute(e.arrays, params) for e in natural])
+        fid: status_counts([task.feature(fid).compute(e.feature_arrays, params) for e in natural])
         for fid in hbf_ids
     }
 
@@ -345,7 +356,7 @@ def hbf_selection(db: Database, study_id: int, settings: AnalysisSettings) -> di
             e for e in guided if e.info.condition.split(":")[-1] in set(main["representative"])
         ]
         curation_note = "guided sections labelled guided:HBF-k of a representative HBF"
-    return _clean(
+    return _clean_dict(
         {
             "study": data.study,
             "laplacian_scores": main["laplacian_scores"],
@@ -376,7 +387,11 @@ def hbf_selection(db: Database, study_id: int, settings: AnalysisSettings) -> di
 
 
 def hbf_sensitivity(
-    natural: list[LoadedEpisode], task, params, hbf_ids: list[str], settings: AnalysisSettings
+    natural: list[LoadedEpisode],
+    task: Task,
+    params: Any,
+    hbf_ids: list[str],
+    settings: AnalysisSettings,
 ) -> dict[str, Any]:
     """The Laplacian Score over the grid of open choices (app.domain.sensitivity)."""
     matrices = {}
@@ -389,7 +404,7 @@ def hbf_sensitivity(
             )
             matrices[(cens, dt)] = np.asarray(
                 [
-                    [np.nan if (v := task.feature(f).compute(e.arrays, p).value) is None else v
+                    [np.nan if (v := task.feature(f).compute(e.feature_arrays, p).value) is None else v
                      for f in hbf_ids]
                     for e in natural
                 ],
@@ -408,7 +423,12 @@ def hbf_sensitivity(
     return sensitivity.hbf_grid(matrices, hbf_ids, default)
 
 
-def _rbf_grid(compute, settings: AnalysisSettings) -> dict[str, Any]:
+# The paired (a, b) values of each test at one (threshold scale, censored) point of the grid.
+_GridValues = dict[str, list[tuple[float | None, float | None]]]
+_GridCompute = Callable[[float, str], _GridValues]
+
+
+def _rbf_grid(compute: _GridCompute, settings: AnalysisSettings) -> dict[str, Any]:
     return sensitivity.rbf_grid(
         compute,
         alpha=settings.alpha,
@@ -430,7 +450,8 @@ def _ratings(db: Database, study_id: int, item: str) -> dict[int, list[int]]:
             .order_by(Rating.id)
         )
         for eid, value in s.execute(q):
-            out[eid].append(value)
+            # The join on Episode.id leaves out ratings without an episode.
+            out[cast(int, eid)].append(value)
     return out
 
 
@@ -440,7 +461,13 @@ def _rating_of(ratings: dict[int, list[int]], eid: int) -> float | None:
     return float(vals[-1]) if vals else None
 
 
-def _paired(a: list, b: list, ids: list, labels: tuple[str, str], settings) -> dict[str, Any]:
+def _paired(
+    a: Sequence[float | None],
+    b: Sequence[float | None],
+    ids: Sequence[str],
+    labels: tuple[str, str],
+    settings: AnalysisSettings,
+) -> dict[str, Any]:
     return stats.paired_test(
         a, b, ids=ids, labels=labels, zero_method=settings.zero_method, alpha=settings.alpha
     )
@@ -487,7 +514,7 @@ def rbf_interpreter(db: Database, study_id: int, settings: AnalysisSettings) -> 
         per_rbf[rid]["p_holm"] = p
         per_rbf[rid]["influential"] = rid in influential
     pairs = [
-        DiversionPair(pid, rbf, m["normal"].arrays, m["diversion"].arrays)
+        DiversionPair(pid, rbf, m["normal"].feature_arrays, m["diversion"].feature_arrays)
         for (pid, rbf), m in sorted(runs.items())
         if {"normal", "diversion"} <= m.keys()
     ]
@@ -495,20 +522,23 @@ def rbf_interpreter(db: Database, study_id: int, settings: AnalysisSettings) -> 
     runs_of = [m for _, m in sorted(runs.items())]
     rbf_status = {
         f.id: status_counts(
-            [f.compute(m[mode].arrays, params) for m in runs_of for mode in m
+            [f.compute(m[mode].feature_arrays, params) for m in runs_of for mode in m
              if m[mode].info.condition.endswith(f":{f.id}")]
         )
         for f in task.rbfs
     }  # fmt: skip
 
-    def grid_values(scale: float, censored: str):
+    def grid_values(scale: float, censored: str) -> _GridValues:
         p = _scaled(
             replace(params, censored=censored) if hasattr(params, "censored") else params, scale
         )
         out = {}
         for f in task.rbfs:
             out[f"{f.id}: normal vs diversion"] = [
-                (f.compute(m["normal"].arrays, p).value, f.compute(m["diversion"].arrays, p).value)
+                (
+                    f.compute(m["normal"].feature_arrays, p).value,
+                    f.compute(m["diversion"].feature_arrays, p).value,
+                )
                 for (pid, rbf), m in sorted(runs.items())
                 if rbf == f.id and {"normal", "diversion"} <= m.keys()
             ]
@@ -548,7 +578,7 @@ def rbf_interpreter(db: Database, study_id: int, settings: AnalysisSettings) -> 
             "undefined": c["undefined"],
             "subjects": c["subjects"],
         }
-    return _clean(
+    return _clean_dict(
         {
             "study": data.study,
             "rbfs": per_rbf,
@@ -568,7 +598,7 @@ def rbf_interpreter(db: Database, study_id: int, settings: AnalysisSettings) -> 
     )
 
 
-def within_run_check(episodes: list[LoadedEpisode], task, params) -> dict[str, Any]:
+def within_run_check(episodes: list[LoadedEpisode], task: Task, params: Any) -> dict[str, Any]:
     """Per RBF, the realised ratio inside each controller-recorded diversion run.
 
     A diversion run recorded by the controller holds both streams: the performer's joints (what
@@ -584,9 +614,16 @@ def within_run_check(episodes: list[LoadedEpisode], task, params) -> dict[str, A
     rows: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for e in episodes:
         mode, _, rbf = e.info.condition.partition(":")
-        a = e.arrays
-        if mode != "diversion" or any(a.get(k) is None for k in ("performer_joints", "joints",
-                                                                 "human_hand")):  # fmt: skip
+        a = cast(Arrays, e.arrays)  # the three arrays used below are checked not None first
+        if mode != "diversion" or any(a.get(k) is None for k in ("performer_joints", "joints")):
+            continue  # imported runs: no performer stream, nothing to compare inside the run
+        if a.get("human_hand") is None:
+            # A recorded run stays in the check, with why it has no ratio: dropping it would
+            # hide a run the researcher made.
+            rows[rbf].append({
+                "episode_id": e.info.id, "subject": e.label,
+                "reason": "the human hand was not recorded at every step (a step without a pose)",
+            })  # fmt: skip
             continue
         values = {}
         for name, q in (("performer", clamp(a["performer_joints"])), ("puppet", a["joints"])):
@@ -643,7 +680,7 @@ def evaluation(
     )
     pairs_of = [(a, b) for a, b in combinations(POLICIES, 2)]
 
-    def by_policy(value_of) -> dict[str, Any]:
+    def by_policy(value_of: Callable[[LoadedEpisode], float | None]) -> dict[str, Any]:
         vals = {p: [value_of(by[w][p]) if p in by[w] else None for w in who] for p in POLICIES}
         out: dict[str, Any] = {
             p: {
@@ -665,13 +702,15 @@ def evaluation(
     likert = by_policy(lambda e: _rating_of(ratings, e.info.id))
     rbf_status = {
         f.id: {
-            pol: status_counts([f.compute(by[w][pol].arrays, params) for w in who if pol in by[w]])
+            pol: status_counts(
+                [f.compute(by[w][pol].feature_arrays, params) for w in who if pol in by[w]]
+            )
             for pol in POLICIES
         }
         for f in task.rbfs
     }
 
-    def grid_values(scale: float, censored: str):
+    def grid_values(scale: float, censored: str) -> _GridValues:
         p = _scaled(
             replace(params, censored=censored) if hasattr(params, "censored") else params, scale
         )
@@ -679,7 +718,10 @@ def evaluation(
         for rid in rbf_ids:
             f = task.feature(rid)
             vals = {
-                pol: [f.compute(by[w][pol].arrays, p).value if pol in by[w] else None for w in who]
+                pol: [
+                    f.compute(by[w][pol].feature_arrays, p).value if pol in by[w] else None
+                    for w in who
+                ]
                 for pol in POLICIES
             }
             for a, b in pairs_of:
@@ -692,8 +734,8 @@ def evaluation(
         f = task.feature(rid)
         raw: dict[int, Any] = {}
 
-        def value(e: LoadedEpisode, f=f, raw=raw) -> float | None:
-            fv = f.compute(e.arrays, params)
+        def value(e: LoadedEpisode, f: FeatureDef = f, raw: dict[int, Any] = raw) -> float | None:
+            fv = f.compute(e.feature_arrays, params)
             raw[e.info.id] = fv.to_dict()
             return fv.value
 
@@ -713,7 +755,7 @@ def evaluation(
             }
         )
         rbf[rid] = res
-    return _clean(
+    return _clean_dict(
         {
             "study": data.study,
             "participants": who,
@@ -733,10 +775,10 @@ def evaluation(
     )
 
 
-_CACHE: dict[tuple, dict[str, Any]] = {}
+_CACHE: dict[tuple[Any, ...], dict[str, Any]] = {}
 _CACHE_LOCK = threading.Lock()
 # One computation per key at a time: requests that arrive while it runs wait for its result.
-_COMPUTING: dict[tuple, threading.Lock] = {}
+_COMPUTING: dict[tuple[Any, ...], threading.Lock] = {}
 
 
 def _state(db: Database, study_id: int) -> tuple[str, int | None]:

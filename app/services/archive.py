@@ -43,7 +43,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
-from typing import BinaryIO
+from typing import IO, BinaryIO
 
 MAX_UPLOAD_BYTES = 64 * 1024 * 1024  # compressed upload, before any extraction
 MAX_MEMBERS = 20_000  # files and folders together
@@ -154,7 +154,9 @@ def _target(dest: Path, rel: PurePosixPath) -> Path:
     return target
 
 
-def _copy(src: BinaryIO, target: Path, name: str, budget: _Budget, check_ratio: Callable) -> None:
+def _copy(
+    src: IO[bytes], target: Path, name: str, budget: _Budget, check_ratio: Callable[..., None]
+) -> None:
     """Copy a member's data, counting every byte against the budget as it is written."""
     target.parent.mkdir(parents=True, exist_ok=True)
     n = 0
@@ -335,7 +337,7 @@ def clean_stale_work_dirs(parent: Path) -> list[Path]:
     """Remove the extraction folders of processes that are gone (a kill -9 mid-upload), and
     those of the older, unnamed layout; a live process's folder (another server sharing the
     data folder) stays."""
-    removed = []
+    removed: list[Path] = []
     if not parent.is_dir():
         return removed
     for path in parent.glob(f"{WORK_PREFIX}*"):

@@ -17,7 +17,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 from sqlalchemy import select
@@ -30,6 +30,11 @@ from app.services.analyses import AnalysisSettings, LoadedEpisode, hbf_selection
 from app.storage import audit
 from app.storage.db import Database
 from app.storage.models import BCModel, Job, Study, utcnow
+
+if TYPE_CHECKING:  # torch is imported only where a model is trained or loaded
+    from app.bc.dataset import BCDataset
+    from app.bc.policy import LoadedPolicy
+    from app.bc.train import TrainConfig, TrainedPolicy
 
 log = logging.getLogger(__name__)
 
@@ -109,18 +114,19 @@ def training_set(
     raise BCError(f"unknown dataset {dataset!r}: natural, guided or selection")
 
 
-def _bc_dataset(ts: TrainingSet, window: int):
+def _bc_dataset(ts: TrainingSet, window: int) -> BCDataset:
     from app.bc.dataset import build_dataset
 
     return build_dataset(
-        [e.arrays for e in ts.episodes],
+        # An array that is None (not recorded at every step) fails build_dataset's shape checks.
+        [e.feature_arrays for e in ts.episodes],
         window=window,
         name=ts.name,
         episode_ids=[str(e.info.id) for e in ts.episodes],
     )
 
 
-def train_config(epochs: int = 500, **kw: Any):
+def train_config(epochs: int = 500, **kw: Any) -> TrainConfig:
     from app.bc.train import TrainConfig
 
     if epochs < 1:
@@ -157,7 +163,7 @@ def train_and_store(
     sets = [(ds, seed, training_set(db, study_id, ds, seed)) for ds in datasets for seed in seeds]
     # One BCDataset per distinct training set; train_policies trains each with every seed.
     with db.read() as s:
-        task = get_task(s.get(Study, study_id).task)
+        task = get_task(cast(Study, s.get(Study, study_id)).task)  # training_set loaded it
     bc_sets = [_bc_dataset(ts, task.window) for _, _, ts in sets]
     # Each (dataset, seed) pair has its own subsample, so each is its own BCDataset trained
     # with its own seed; pairs sharing a seed are stacked in one run.
@@ -208,13 +214,20 @@ def train_and_store(
     return ids
 
 
-def _train_pairs(train_policies, bc_sets, seeds, config, progress, should_stop):
+def _train_pairs(
+    train_policies: Callable[..., list[TrainedPolicy]],
+    bc_sets: Sequence[BCDataset],
+    seeds: Sequence[int],
+    config: TrainConfig,
+    progress: Callable[[int, list[float]], None] | None,
+    should_stop: Callable[[], bool] | None,
+) -> list[TrainedPolicy]:
     """train_policies trains the cross product datasets × seeds; here each dataset has its own
     seed, so group the datasets by seed and run one stacked call per distinct seed set."""
     by_seed: dict[int, list[int]] = {}
     for i, seed in enumerate(seeds):
         by_seed.setdefault(seed, []).append(i)
-    out: list[Any] = [None] * len(bc_sets)
+    out: list[Any] = [None] * len(bc_sets)  # every slot is filled below
     for seed, idx in by_seed.items():
         trained = train_policies(
             [bc_sets[i] for i in idx], [seed], config, progress=progress, should_stop=should_stop
@@ -224,7 +237,7 @@ def _train_pairs(train_policies, bc_sets, seeds, config, progress, should_stop):
     return out
 
 
-def load_model(db: Database, model_id: int):
+def load_model(db: Database, model_id: int) -> LoadedPolicy:
     try:
         return store.load_model(db, model_id)
     except store.ModelError as e:
@@ -290,7 +303,9 @@ def evaluate_models(
     return out
 
 
-def reproduce_hook(epochs: int = 500, seeds: Sequence[int] = (0,)):
+def reproduce_hook(
+    epochs: int = 500, seeds: Sequence[int] = (0,)
+) -> Callable[[Database, dict[str, int], dict[str, Any]], dict[str, Any]]:
     """For ``reproduce``: train natural and guided BC for each seed, evaluate on the WoZ runs,
     and compare the seed-averaged per-participant errors."""
 
@@ -307,7 +322,7 @@ def reproduce_hook(epochs: int = 500, seeds: Sequence[int] = (0,)):
         episodes = wizard_of_oz_episodes(db, study_id=study_ids["evaluation"])
         per: dict[str, list[dict[str, float]]] = {d: [] for d in DATASETS}
         with db.read() as s:
-            rows = [s.get(BCModel, i) for i in ids]
+            rows = [cast(BCModel, s.get(BCModel, i)) for i in ids]  # just stored
         policies = [load_policy(row.path) for row in rows]
         # The seed-averaged natural and guided errors are compared: same labels for all.
         evaluate.common_label_offset(policies)
@@ -435,7 +450,7 @@ def _run_taken(
     epochs = int(params.get("epochs", 500))
     last = {"t": 0.0, "cancel": False, "checked": 0.0}
 
-    def progress(epoch: int, losses) -> None:
+    def progress(epoch: int, losses: list[float]) -> None:
         losses = [float(x) for x in losses]
         if on_progress:
             on_progress(epoch, epochs, losses)
@@ -444,7 +459,7 @@ def _run_taken(
         if now - last["t"] >= 0.5 or epoch >= epochs:
             last["t"] = now
             with db.write() as s:
-                j = s.get(Job, job_id)
+                j = cast(Job, s.get(Job, job_id))  # this process took the job: its row exists
                 if j.status != "running":
                     heartbeat.lost.set()
                     return
@@ -460,8 +475,8 @@ def _run_taken(
         if now - last["checked"] >= 0.5:
             last["checked"] = now
             with db.read() as s:
-                last["cancel"] = bool(s.get(Job, job_id).cancel_requested)
-        return last["cancel"]
+                last["cancel"] = bool(cast(Job, s.get(Job, job_id)).cancel_requested)
+        return bool(last["cancel"])  # only ever set to a bool
 
     try:
         ids = train_and_store(
@@ -482,7 +497,7 @@ def _run_taken(
         log.exception("job %s failed", job_id)
     log.info("job %s: %s %s", job_id, status, result or error or "")
     with db.write() as s:
-        j = s.get(Job, job_id)
+        j = cast(Job, s.get(Job, job_id))  # this process took the job: its row exists
         if j.status != "running":  # marked dead by the server while this process was silent
             log.warning("job %s: already %s (%s), not overwritten", job_id, j.status, j.error)
             return job_dict(j)
@@ -512,7 +527,7 @@ def lopo_evaluate(
     if len(people) < 2:
         raise BCError("leave-one-participant-out needs at least two participants")
     with db.read() as s:
-        task = get_task(s.get(Study, study_id).task)
+        task = get_task(cast(Study, s.get(Study, study_id)).task)  # training_set loaded it
     folds = [
         TrainingSet(
             f"{dataset} without {p}",

@@ -4,6 +4,7 @@ listed for the API and the BC page."""
 
 from __future__ import annotations
 
+import threading
 from typing import Any
 
 from sqlalchemy import select
@@ -11,6 +12,7 @@ from sqlalchemy import select
 from app.services import bc_jobs, job_queue
 from app.services.errors import Conflict, Invalid, NotFound
 from app.services.job_queue import QueueConfig
+from app.storage import audit
 from app.storage.db import Database
 from app.storage.models import BCModel, Job, Study
 
@@ -34,7 +36,24 @@ def model_dict(m: BCModel) -> dict[str, Any]:
         "train_seconds": m.train_seconds,
         "code_version": m.code_version,
         "created_at": m.created_at.isoformat() if m.created_at else None,
+        "note": m.note,
+        "archived": bool(m.archived),
     }
+
+
+# In ``job.params``: the key of the form render that asked for the job (a page makes one per
+# render), so a second POST of the same form, a double click, gets the first job back.
+REQUEST_KEY = "client_request_id"
+_starting = threading.Lock()  # one check-then-queue at a time in this process
+
+
+def _job_for_request(db: Database, owner: str | None, key: str) -> int | None:
+    with db.read() as s:
+        for jid, params in s.execute(select(Job.id, Job.params).order_by(Job.id.desc())):
+            p = params or {}
+            if p.get(REQUEST_KEY) == key and p.get(job_queue.OWNER_KEY) == owner:
+                return int(jid)
+    return None
 
 
 def start_training(
@@ -55,7 +74,31 @@ def start_training(
     Every training set is built first, so a request that cannot be trained (unknown study,
     too few guided demonstrations) is refused now rather than failing in the background; an
     owner with ``queue.max_per_user`` jobs queued or running is refused (TooManyJobs, 429).
+    A request with the ``client_request_id`` of an earlier one of the owner's is answered with
+    that job (idempotent: a double-clicked form makes one job).
     """
+    key = params.get(REQUEST_KEY)
+    if not key:
+        return _start(db, study_id, datasets, seeds, params, queue, actor, owner, retry_of, spawn)
+    with _starting:
+        found = _job_for_request(db, owner, str(key))
+        if found is not None:
+            return bc_jobs.get_job(db, found)
+        return _start(db, study_id, datasets, seeds, params, queue, actor, owner, retry_of, spawn)
+
+
+def _start(
+    db: Database,
+    study_id: int,
+    datasets: list[str],
+    seeds: list[int],
+    params: dict[str, Any],
+    queue: QueueConfig,
+    actor: str,
+    owner: str | None,
+    retry_of: int | None,
+    spawn: job_queue.Spawn | None,
+) -> dict[str, Any]:
     try:
         for ds in datasets:
             for seed in seeds:
@@ -92,6 +135,7 @@ def retry_job(
             f"job {job_id} is {old['status']}: only a failed or cancelled job is retried"
         )
     request = job_queue.request_of(old["params"])
+    request.pop(REQUEST_KEY, None)  # a retry is a new request, not a repeat of the old one
     return start_training(
         db,
         int(request["study_id"]),
@@ -136,6 +180,47 @@ def list_jobs(db: Database, queue: QueueConfig | None = None) -> list[dict[str, 
             bc_jobs.job_dict(j, where.get(j.id))
             for j in s.scalars(select(Job).order_by(Job.id.desc()))
         ]
+
+
+def get_model(db: Database, model_id: int) -> dict[str, Any]:
+    with db.read() as s:
+        m = s.get(BCModel, model_id)
+        if m is None:
+            raise NotFound(f"model {model_id} not found")
+        return model_dict(m)
+
+
+def update_model(
+    db: Database,
+    model_id: int,
+    actor: str,
+    *,
+    name: str | None = None,
+    note: str | None = None,
+    archived: bool | None = None,
+) -> dict[str, Any]:
+    """Rename a model, set its note, archive or restore it (audited as ``model_updated``)."""
+    with db.write() as s:
+        m = s.get(BCModel, model_id)
+        if m is None:
+            raise NotFound(f"model {model_id} not found")
+        changes: dict[str, Any] = {}
+        if name is not None:
+            name = name.strip()
+            if not name:
+                raise Invalid("name: give the model a name")
+            changes["name"] = [m.name, name]
+            m.name = name
+        if note is not None:
+            changes["note"] = note.strip() or None
+            m.note = note.strip() or None
+        if archived is not None:
+            changes["archived"] = archived
+            m.archived = archived
+        if changes:
+            audit.record(s, actor, "model_updated", f"bc_model:{model_id}", changes)
+        s.flush()
+        return model_dict(m)
 
 
 def list_models(db: Database) -> list[dict[str, Any]]:

@@ -110,7 +110,7 @@ def _rows(zf: zipfile.ZipFile, name: str) -> list[dict[str, str]]:
 
 def _check_manifest(zf: zipfile.ZipFile) -> dict[str, Any]:
     try:
-        manifest = json.loads(zf.read("manifest.json"))
+        manifest: dict[str, Any] = json.loads(zf.read("manifest.json"))
     except KeyError:
         raise CsvImportError("manifest.json: missing (not an export of this platform)") from None
     except json.JSONDecodeError as e:
@@ -154,13 +154,13 @@ def import_csv_export(db: Database, path: Path | str, actor: str = "cli") -> Csv
     source = study.get("source") or (
         f"export:{manifest['study']['id']}:{manifest['audit']['head_hash'][:16]}"
     )
-    for e in tables["episodes"]:
-        if e["complete"] == "1":
-            arrays = steps.get(int(e["episode_id"]), {})
+    for ep_row in tables["episodes"]:
+        if ep_row["complete"] == "1":
+            arrays = steps.get(int(ep_row["episode_id"]), {})
             got = episode_hash({k: arrays.get(k) for k in STEP_ARRAYS})
-            if got != e["content_sha256"]:
+            if got != ep_row["content_sha256"]:
                 raise CsvImportError(
-                    f"episodes.csv: episode {e['episode_id']} does not match its steps' hash"
+                    f"episodes.csv: episode {ep_row['episode_id']} does not match its steps' hash"
                 )
     with db.write() as s:
         if s.scalar(select(Study.id).where(Study.source == source)) is not None:
@@ -172,7 +172,7 @@ def import_csv_export(db: Database, path: Path | str, actor: str = "cli") -> Csv
         s.add(st)
         s.flush()
         sessions: dict[int, StudySession] = {}
-        participants: dict[str, Participant] = {}
+        participants: dict[str | None, Participant] = {}
         for r in tables["sessions"]:
             code = _text(r["participant"])
             if s.scalar(select(Participant.id).where(Participant.code == code)) is not None:
@@ -241,6 +241,7 @@ def import_csv_export(db: Database, path: Path | str, actor: str = "cli") -> Csv
                 s.execute(insert(Step), [{"episode_id": ep.id, **row} for row in rows])
                 n_steps += len(rows)
         n_ratings = 0
+        new_ratings: dict[int, int] = {}  # exported rating id -> the new row's id
         for name in ("ratings", "questionnaires"):
             for r in tables[name]:
                 crid = r["client_request_id"]
@@ -249,23 +250,28 @@ def import_csv_export(db: Database, path: Path | str, actor: str = "cli") -> Csv
                         f"{name}.csv: client request id {crid} already exists here"
                     )
                 old_ep = _int(r.get("episode_id", ""))
-                s.add(
-                    Rating(
-                        session_id=sessions[int(r["session_id"])].id,
-                        episode_id=episodes[old_ep].id if old_ep is not None else None,
-                        item=r["item"], value=int(r["value"]), scale_min=int(r["scale_min"]),
-                        scale_max=int(r["scale_max"]), client_request_id=crid,
-                        created_at=_dt(r["submitted_at"]), source=r["source"] or "import",
-                        source_ref=_text(r["source_ref"]),
-                    )
+                # A changed answer keeps naming the row it superseded (exports list the
+                # superseded row first); files from before superseding have no such column.
+                old_sup = _int(r.get("supersedes_id", "") or "")
+                rating = Rating(
+                    session_id=sessions[int(r["session_id"])].id,
+                    episode_id=episodes[old_ep].id if old_ep is not None else None,
+                    item=r["item"], value=int(r["value"]), scale_min=int(r["scale_min"]),
+                    scale_max=int(r["scale_max"]), client_request_id=crid,
+                    created_at=_dt(r["submitted_at"]), source=r["source"] or "import",
+                    source_ref=_text(r["source_ref"]),
+                    supersedes_id=new_ratings.get(old_sup) if old_sup is not None else None,
                 )  # fmt: skip
+                s.add(rating)
+                s.flush()
+                new_ratings[int(r["rating_id"])] = rating.id
                 n_ratings += name == "ratings"
         for r in demographics:
-            p = participants.get(_text(r["participant"]))
-            if p is not None:
+            part = participants.get(_text(r["participant"]))
+            if part is not None:
                 s.add(
                     Demographics(
-                        participant_id=p.id, age_band=_text(r["age_band"]),
+                        participant_id=part.id, age_band=_text(r["age_band"]),
                         gender=_text(r["gender"]), robot_experience=_text(r["robot_experience"]),
                     )
                 )  # fmt: skip

@@ -77,6 +77,12 @@ CRID = Col(
     "id the client made once per answer; a retried submit carries the same id (stored once)",
 )
 P_EXCL = Col("participant_excluded", "boolean", "the participant is excluded from the analyses")
+# A changed answer is a new row superseding the earlier one; both are exported, and the
+# analyses use the effective rows only (superseded_by empty).
+SUPERSEDES = Col("supersedes_id", "integer", "the earlier answer this one changed (empty: none)")
+SUPERSEDED_BY = Col(
+    "superseded_by", "integer", "the later answer that changed this one (empty: it stands)"
+)
 
 _JOINTS = pepper.JOINT_NAMES
 
@@ -204,6 +210,8 @@ TABLES: tuple[Table, ...] = (
             Col("episode_excluded", "boolean", "its episode is excluded (left out of the tests)"),
             Col("episode_incomplete", "boolean", "its episode is incomplete"),
             P_EXCL,
+            SUPERSEDES,
+            SUPERSEDED_BY,
         ),
         primary_key=("rating_id",),
         foreign_keys=((("episode_id",), "episodes", ("episode_id",)),),
@@ -230,6 +238,8 @@ TABLES: tuple[Table, ...] = (
             SOURCE_REF,
             CRID,
             P_EXCL,
+            SUPERSEDES,
+            SUPERSEDED_BY,
         ),
         primary_key=("rating_id",),
         foreign_keys=((("session_id",), "sessions", ("session_id",)),),

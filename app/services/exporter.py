@@ -14,16 +14,19 @@ import json
 import logging
 import zipfile
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 from sqlalchemy import func, select
+from sqlalchemy.orm import Session
 
 from app.domain import published as fmt
 from app.domain.robots import pepper
+from app.domain.tasks.base import Arrays, FeatureDef
 from app.services import export_schema as xs
 from app.services import outcomes
 from app.services.errors import Invalid, NotFound
@@ -84,7 +87,7 @@ class _Sink(io.RawIOBase):
     def writable(self) -> bool:
         return True
 
-    def write(self, b) -> int:  # type: ignore[override]
+    def write(self, b: bytes) -> int:  # type: ignore[override]  # zipfile writes bytes only
         self.buf.extend(b)
         self.pos += len(b)
         return len(b)
@@ -107,7 +110,7 @@ class _Zip:
     def __init__(self) -> None:
         self.sink = _Sink()
         self.zf = zipfile.ZipFile(self.sink, "w", compression=zipfile.ZIP_DEFLATED)
-        self.manifest: list[dict] = []
+        self.manifest: list[dict[str, Any]] = []
 
     def add(self, name: str, data: bytes, rows: int) -> bytes:
         self.zf.writestr(name, data)
@@ -121,7 +124,7 @@ class _Zip:
         )
         return self.sink.take()
 
-    def finish(self, meta: dict) -> bytes:
+    def finish(self, meta: dict[str, Any]) -> bytes:
         manifest = {**meta, "files": self.manifest}
         self.zf.writestr("manifest.json", json.dumps(manifest, indent=2))
         self.zf.close()
@@ -167,7 +170,7 @@ def export_study(
                 f"study {study_id} has no complete episode: the published layout holds "
                 "recordings only (use format csv)"
             )
-        study_meta = {
+        study_meta: dict[str, Any] = {
             "id": study.id,
             "name": study.name,
             "kind": study.kind,
@@ -188,7 +191,8 @@ def export_study(
         "included" if opts.include_demographics else "left out",
     )  # fmt: skip
     with db.read() as s:
-        head = audit.head(s)
+        # Not None: the export event was just recorded.
+        head = cast(tuple[int, str], audit.head(s))
         chain = audit.chain_id(s)
     from app.services.verify import write_head
 
@@ -209,7 +213,7 @@ def export_study(
     return _with_meta(gen, meta)
 
 
-def _with_meta(gen: Iterator[bytes | _Zip], meta: dict) -> Iterator[bytes]:
+def _with_meta(gen: Iterator[bytes | _Zip], meta: dict[str, Any]) -> Iterator[bytes]:
     z = None
     for item in gen:
         if isinstance(item, _Zip):
@@ -234,7 +238,9 @@ def _subject_numbers(infos: list[EpisodeInfo]) -> dict[int, int]:
     return numbers
 
 
-def _published(db: Database, study_id: int, kind: str, config: dict) -> Iterator[bytes | _Zip]:
+def _published(
+    db: Database, study_id: int, kind: str, config: dict[str, Any]
+) -> Iterator[bytes | _Zip]:
     z = _Zip()
     yield z
     root = _EXPERIMENT[kind]
@@ -247,10 +253,11 @@ def _published(db: Database, study_id: int, kind: str, config: dict) -> Iterator
         folders[_folder(root, kind, info, numbers[info.participant_id])].append(info)
     with db.read() as s:
         ratings: dict[int, list[outcomes.RatingRow]] = defaultdict(list)
-        for r in outcomes.rating_rows(s, study_id):
+        # The published layout has one answer per rating: a changed answer's latest row.
+        for r in outcomes.effective(outcomes.rating_rows(s, study_id)):
             ratings[r.episode_id].append(r)
         answers: dict[str, list[outcomes.AnswerRow]] = defaultdict(list)
-        for a in outcomes.answer_rows(s, study_id):
+        for a in outcomes.effective(outcomes.answer_rows(s, study_id)):
             answers[a.participant].append(a)
     subject_folder: dict[str, str] = {}
     for folder, eps in sorted(folders.items()):
@@ -258,7 +265,9 @@ def _published(db: Database, study_id: int, kind: str, config: dict) -> Iterator
         with db.read() as s:
             arrays = load_step_arrays(s, [e.id for e in eps])
         for name, (_, field) in fmt.RECORDING_FILES.items():
-            text = fmt.format_recording([arrays[e.id][field] for e in eps]).encode()
+            # An array that is None (not recorded at every step) fails in format_recording.
+            recorded = [cast(np.ndarray, arrays[e.id][field]) for e in eps]
+            text = fmt.format_recording(recorded).encode()
             yield z.add(f"{folder}/{name}", text, rows=text.count(b"\n"))
         # The outcome beside the trajectories: each rating names its episode by its index in
         # this folder's files.
@@ -278,13 +287,15 @@ def _published(db: Database, study_id: int, kind: str, config: dict) -> Iterator
         subject_folder.setdefault(
             code, folder if kind == "hbf_collection" else folder.rsplit("/", 1)[0]
         )
-    for code, rows in sorted(answers.items()):
+    for code, code_answers in sorted(answers.items()):
         if code in subject_folder:
-            data = _table_bytes(PUBLISHED_ANSWER_COLUMNS, [a.to_dict() for a in rows])
-            yield z.add(f"{subject_folder[code]}/{fmt.QUESTIONNAIRE_FILE}", data, rows=len(rows))
-    for name, rows in _order_lists(kind, infos, numbers, config).items():
-        text = fmt.format_int_table(rows).encode()
-        yield z.add(f"{root}/{name}.csv", text, rows=len(rows))
+            data = _table_bytes(PUBLISHED_ANSWER_COLUMNS, [a.to_dict() for a in code_answers])
+            yield z.add(
+                f"{subject_folder[code]}/{fmt.QUESTIONNAIRE_FILE}", data, rows=len(code_answers)
+            )
+    for name, order_rows in _order_lists(kind, infos, numbers, config).items():
+        text = fmt.format_int_table(order_rows).encode()
+        yield z.add(f"{root}/{name}.csv", text, rows=len(order_rows))
 
 
 def _folder(root: str, kind: str, info: EpisodeInfo, number: int | None) -> str:
@@ -300,7 +311,7 @@ def _folder(root: str, kind: str, info: EpisodeInfo, number: int | None) -> str:
 
 
 def _order_lists(
-    kind: str, infos: list[EpisodeInfo], numbers: dict[int, int], config: dict
+    kind: str, infos: list[EpisodeInfo], numbers: dict[int, int], config: dict[str, Any]
 ) -> dict[str, list[list[int]]]:
     """Orders derived from the stored sections; rows of planned but absent participants are
     kept from the study's published order lists so that the files stay as they were."""
@@ -350,7 +361,7 @@ def _merge(planned: list[list[int]] | None, actual: dict[int, list[int]]) -> lis
     return rows
 
 
-def _cell(v) -> str:
+def _cell(v: object) -> str:
     """One CSV cell in the export's conventions (export_schema's docstring)."""
     if v is None:
         return ""
@@ -371,7 +382,7 @@ def _iso_cell(at: str | None) -> datetime | None:
     return datetime.fromisoformat(at) if at else None
 
 
-def _table_bytes(header: list[str], rows: list[dict]) -> bytes:
+def _table_bytes(header: list[str], rows: list[dict[str, Any]]) -> bytes:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(header)
@@ -385,7 +396,7 @@ def _mode(condition: str) -> tuple[str, str | None]:
     return mode, (rest if rest.startswith("RBF-") else None)
 
 
-def _csv(db: Database, study: dict, opts: ExportOptions) -> Iterator[bytes | _Zip]:
+def _csv(db: Database, study: dict[str, Any], opts: ExportOptions) -> Iterator[bytes | _Zip]:
     from app.services.analyses import AnalysisSettings, _task_params
 
     z = _Zip()
@@ -403,10 +414,10 @@ def _csv(db: Database, study: dict, opts: ExportOptions) -> Iterator[bytes | _Zi
     rows = 0
     size = 0
     infos: list[EpisodeInfo] = []
-    feature_rows: list[dict] = []
+    feature_rows: list[dict[str, Any]] = []
     with db.read() as s, z.zf.open(name, "w", force_zip64=True) as out:
 
-        def emit(cells: list) -> None:
+        def emit(cells: list[Any]) -> None:
             nonlocal rows, size
             line_buf = io.StringIO()
             csv.writer(line_buf, lineterminator="\n").writerow(cells)
@@ -432,9 +443,10 @@ def _csv(db: Database, study: dict, opts: ExportOptions) -> Iterator[bytes | _Zi
                 int(info.excluded),
                 int(info.incomplete),
             ]
-            n = len(arrays["t"])
+            t = cast(np.ndarray, arrays["t"])  # every step has its index
+            n = len(t)
             for i in range(n):
-                cells = [*meta, int(arrays["t"][i])]
+                cells = [*meta, int(t[i])]
                 ts = arrays["timestamp"]
                 cells.append("" if ts is None else repr(float(ts[i])))
                 for f in ("observation", "human_hand", "joints", "robot_hand", "robot_ori"):
@@ -471,7 +483,7 @@ def _csv(db: Database, study: dict, opts: ExportOptions) -> Iterator[bytes | _Zi
     wide = outcomes.participant_condition_means(ratings)
     wide_cols = xs.wide_columns(wide["columns"])
     wide_rows = [{"participant": p, **cells} for p, cells in wide["rows"].items()]
-    tables: list[tuple[xs.Table, tuple[xs.Col, ...] | None, list[dict]]] = [
+    tables: list[tuple[xs.Table, tuple[xs.Col, ...] | None, list[dict[str, Any]]]] = [
         (xs.BY_NAME["episodes"], None, episodes),
         (xs.BY_NAME["ratings"], None, [r.to_dict() for r in ratings]),
         (xs.BY_NAME["questionnaires"], None, [a.to_dict() for a in answers]),
@@ -507,11 +519,18 @@ def _csv(db: Database, study: dict, opts: ExportOptions) -> Iterator[bytes | _Zi
     yield z.add("episodes.json", data, rows=len(episodes))
 
 
-def _feature_rows(info: EpisodeInfo, arrays, features, params, settings_json: str) -> list[dict]:
+def _feature_rows(
+    info: EpisodeInfo,
+    arrays: Mapping[str, np.ndarray | None],
+    features: Sequence[FeatureDef],
+    params: Any,
+    settings_json: str,
+) -> list[dict[str, Any]]:
     out = []
     for f in features:
         try:
-            fv = f.compute(arrays, params)
+            # A feature raises on an array that is None (never recorded): caught below.
+            fv = f.compute(cast(Arrays, arrays), params)
             value, unit, reason, bound = fv.value, fv.unit, fv.reason, fv.bound
             censored, status = fv.censored, fv.status
         except (KeyError, TypeError, ValueError, IndexError) as e:
@@ -530,15 +549,15 @@ def _feature_rows(info: EpisodeInfo, arrays, features, params, settings_json: st
 
 
 def _sessions_and_trials(
-    s, study_id: int, config: dict, infos: list[EpisodeInfo]
-) -> tuple[list[dict], list[dict]]:
+    s: Session, study_id: int, config: dict[str, Any], infos: list[EpisodeInfo]
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     by_trial: dict[int, list[EpisodeInfo]] = defaultdict(list)
     first_episode: dict[int, int] = {}
     for info in infos:
         by_trial[info.trial_id].append(info)
         first_episode[info.section_id] = min(first_episode.get(info.section_id, info.id), info.id)
-    sessions: list[dict] = []
-    trials: list[dict] = []
+    sessions: list[dict[str, Any]] = []
+    trials: list[dict[str, Any]] = []
     q = (
         select(StudySession, Participant)
         .join(Participant, Participant.id == StudySession.participant_id)
@@ -604,7 +623,7 @@ def _sessions_and_trials(
     return sessions, trials
 
 
-def _demographics(s, study_id: int) -> list[dict]:
+def _demographics(s: Session, study_id: int) -> list[dict[str, Any]]:
     q = (
         select(Participant.code, Demographics)
         .join(StudySession, StudySession.participant_id == Participant.id)

@@ -40,7 +40,8 @@ class ImportConflict(ValueError):
 
 @dataclass
 class ImportSummary:
-    created: Counter = field(default_factory=Counter)  # (study kind, condition) -> episodes
+    # (study kind, condition) -> episodes
+    created: Counter[tuple[str, str]] = field(default_factory=Counter)
     unchanged: int = 0
     warnings: list[str] = field(default_factory=list)
     study_ids: dict[str, int] = field(default_factory=dict)

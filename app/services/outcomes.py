@@ -3,12 +3,18 @@
 One query each, shared by the REST API, the Ratings tab and every export, so a rating is
 described the same way wherever it leaves the system. A rating with an episode is a trial's
 rating; one without is an end-of-session questionnaire answer (``item`` = ``block.N``).
+
+A changed answer is a new row superseding the earlier one (app.services.ratings). Both are
+listed, each with ``supersedes_id`` and ``superseded_by``; every mean, table and test uses
+only the effective rows (``superseded_by`` empty): one per (episode, item) or per item.
 """
 
 from __future__ import annotations
 
 from collections import defaultdict
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from datetime import datetime
 from typing import Any
 
 from sqlalchemy import select
@@ -40,6 +46,8 @@ class RatingRow:
     episode_excluded: bool
     episode_incomplete: bool
     participant_excluded: bool
+    supersedes_id: int | None = None
+    superseded_by: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -64,14 +72,34 @@ class AnswerRow:
     source_ref: str | None
     client_request_id: str
     participant_excluded: bool
+    supersedes_id: int | None = None
+    superseded_by: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
-def _iso(at) -> str | None:
+def _iso(at: datetime | None) -> str | None:
     # Whole seconds in UTC with a Z: the exports' datetime convention (export_schema).
     return as_utc(at).strftime("%Y-%m-%dT%H:%M:%SZ") if at is not None else None
+
+
+def _superseding(s: Session, ids: list[int]) -> dict[int, int]:
+    """superseded rating id -> the id of the row replacing it, for ``ids``."""
+    out: dict[int, int] = {}
+    for i in range(0, len(ids), 500):
+        chunk = ids[i : i + 500]
+        for new, old in s.execute(
+            select(Rating.id, Rating.supersedes_id).where(Rating.supersedes_id.in_(chunk))
+        ):
+            if old is not None:
+                out[old] = new
+    return out
+
+
+def effective(rows: list[Any]) -> list[Any]:
+    """The rows no later answer supersedes (RatingRow or AnswerRow)."""
+    return [r for r in rows if r.superseded_by is None]
 
 
 def rating_rows(
@@ -109,8 +137,12 @@ def rating_rows(
                 source=r.source, source_ref=r.source_ref,
                 client_request_id=r.client_request_id, episode_excluded=bool(ep.excluded),
                 episode_incomplete=bool(ep.incomplete), participant_excluded=bool(p_excl),
+                supersedes_id=r.supersedes_id,
             )
         )  # fmt: skip
+    by = _superseding(s, [r.rating_id for r in out])
+    for row in out:
+        row.superseded_by = by.get(row.rating_id)
     return out
 
 
@@ -132,6 +164,7 @@ def answer_rows(
     q = q.order_by(Participant.id, Rating.id)
     out = []
     for r, code, p_excl in s.execute(q):
+        meta: tuple[str, str | None, str | None, str | None, bool | None]
         try:
             block, it = questionnaire_item(r.item)
             meta = (block.id, it.left, it.right, block.version, it.reversed)
@@ -145,8 +178,12 @@ def answer_rows(
                 reversed=meta[4], value=r.value, scale_min=r.scale_min, scale_max=r.scale_max,
                 submitted_at=_iso(r.created_at), source=r.source, source_ref=r.source_ref,
                 client_request_id=r.client_request_id, participant_excluded=bool(p_excl),
+                supersedes_id=r.supersedes_id,
             )
         )  # fmt: skip
+    by = _superseding(s, [a.rating_id for a in out])
+    for row in out:
+        row.superseded_by = by.get(row.rating_id)
     return out
 
 
@@ -156,11 +193,12 @@ def participant_condition_means(
     """participant × (condition, item) mean over that participant's rated trials.
 
     Excluded episodes and excluded participants are left out unless asked: the table feeds a
-    paired test, which must see the same data as the results page.
+    paired test, which must see the same data as the results page. Superseded answers (an
+    answer changed on the tablet) are always left out: the latest row of each stands.
     """
     cells: dict[str, dict[str, list[int]]] = defaultdict(lambda: defaultdict(list))
     columns: set[str] = set()
-    for r in rows:
+    for r in effective(rows):
         if not include_excluded and (
             r.episode_excluded or r.episode_incomplete or r.participant_excluded
         ):
@@ -176,7 +214,7 @@ def participant_condition_means(
     return {"columns": cols, "rows": table}
 
 
-def _mean(values: list[float]) -> float | None:
+def _mean(values: Sequence[float]) -> float | None:
     return sum(values) / len(values) if values else None
 
 
@@ -191,7 +229,7 @@ def outcomes_summary(s: Session, study_id: int) -> dict[str, Any]:
     """The study page's Ratings section: participant × condition means of the ratings (the
     same table the paired tests use: excluded episodes and participants left out), a strip
     chart per column, and each questionnaire block's mean per participant."""
-    rows = rating_rows(s, study_id)
+    rows = effective(rating_rows(s, study_id))
     table = participant_condition_means(rows)
     keys = {f"{r.condition}__{r.item}": (r.condition, r.item) for r in rows}
     scales = {f"{r.condition}__{r.item}": (r.scale_min, r.scale_max) for r in rows}
@@ -213,7 +251,7 @@ def outcomes_summary(s: Session, study_id: int) -> dict[str, Any]:
                 "scale": (lo, hi),
             }
         )
-    answers = [a for a in answer_rows(s, study_id) if not a.participant_excluded]
+    answers = [a for a in effective(answer_rows(s, study_id)) if not a.participant_excluded]
     scored: dict[str, dict[str, list[int]]] = defaultdict(lambda: defaultdict(list))
     for a in answers:
         v = a.scale_min + a.scale_max - a.value if a.reversed else a.value
@@ -224,8 +262,7 @@ def outcomes_summary(s: Session, study_id: int) -> dict[str, Any]:
         for p, by in scored.items()
     }
     q_means = {
-        b: _mean([c[b]["mean"] for c in q_rows.values() if c[b]["mean"] is not None])
-        for b in blocks
+        b: _mean([m for c in q_rows.values() if (m := c[b]["mean"]) is not None]) for b in blocks
     }
     return {
         "n_ratings": len(rows),

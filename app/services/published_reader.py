@@ -61,7 +61,9 @@ def _read_text(path: Path, name: str) -> str:
         raise PublishedDataError(f"{name}: not UTF-8 text (byte {e.start})") from None
 
 
-def read_folder(folder: Path, root: Path, steps: int = STEPS) -> tuple[list[dict], list[str]]:
+def read_folder(
+    folder: Path, root: Path, steps: int = STEPS
+) -> tuple[list[dict[str, np.ndarray]], list[str]]:
     """Read the five recording files of one folder; returns per-episode array dicts."""
     warnings: list[str] = []
     rel = folder.relative_to(root).as_posix()
@@ -115,7 +117,7 @@ def read_published(data_dir: Path | str, steps: int = STEPS) -> PublishedDataset
     episodes: list[PublishedEpisode] = []
     warnings: list[str] = []
 
-    def add(folder: Path, **kw) -> list[dict]:
+    def add(folder: Path, **kw: object) -> list[dict[str, np.ndarray]]:
         eps, w = read_folder(folder, root, steps)
         warnings.extend(w)
         return eps
@@ -201,10 +203,10 @@ def read_published(data_dir: Path | str, steps: int = STEPS) -> PublishedDataset
                 f"{ev.name}/baseline_orders_list.csv: row {subject} is not a permutation of 0,1,2"
             )
         for folder_name, condition in fmt.EVALUATION_SECTIONS.items():
-            eps = add(sfolder / folder_name) if (sfolder / folder_name).is_dir() else None
-            if eps is None:
+            section = add(sfolder / folder_name) if (sfolder / folder_name).is_dir() else None
+            if section is None:
                 raise PublishedDataError(f"{(sfolder / folder_name).relative_to(root)}: missing")
-            for i, arrays in enumerate(eps):
+            for i, arrays in enumerate(section):
                 episodes.append(
                     PublishedEpisode(
                         fmt.EVALUATION,

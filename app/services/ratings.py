@@ -1,11 +1,19 @@
-"""Likert ratings: 1..5 only; a repeated submit (same client request id) is a no-op."""
+"""Likert ratings: 1..5 only; a repeated submit (same client request id) is a no-op.
+
+An answer may be changed while its question is still open to change (the tablet decides
+when: until the experimenter moves on). A change is a new row whose ``supersedes_id`` names
+the row it replaces; both are kept. The effective answer of an (episode, item) — or of a
+questionnaire item — is the one row nothing supersedes, which is also its latest row.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
 
 from app.services.errors import Conflict, Invalid, NotFound, ServiceError
 from app.storage import audit
@@ -20,11 +28,11 @@ RatingError = ServiceError
 
 @dataclass
 class RatingResult:
-    rating: dict
+    rating: dict[str, Any]
     created: bool
 
 
-def _out(r: Rating) -> dict:
+def _out(r: Rating, superseded_by: int | None = None) -> dict[str, Any]:
     return {
         "id": r.id,
         "session_id": r.session_id,
@@ -37,7 +45,28 @@ def _out(r: Rating) -> dict:
         "created_at": r.created_at.isoformat() if r.created_at else None,
         "source": r.source,
         "source_ref": r.source_ref,
+        "supersedes_id": r.supersedes_id,
+        "superseded_by": superseded_by,
     }
+
+
+def _superseded_by(s: Session, rating_id: int) -> int | None:
+    return s.scalar(select(Rating.id).where(Rating.supersedes_id == rating_id))
+
+
+def latest_answer(s: Session, session_id: int, episode_id: int | None, item: str) -> Rating | None:
+    """The effective (latest, not superseded) answer of an episode's item or of a
+    questionnaire item (``episode_id`` None), or None."""
+    return s.scalar(
+        select(Rating)
+        .where(
+            Rating.session_id == session_id,
+            Rating.episode_id.is_(None) if episode_id is None else Rating.episode_id == episode_id,
+            Rating.item == item,
+        )
+        .order_by(Rating.id.desc())
+        .limit(1)
+    )
 
 
 def submit_rating(
@@ -53,6 +82,8 @@ def submit_rating(
     scale: tuple[int, int] = (1, 5),
     source: str = "tablet",
     source_ref: str | None = None,
+    allow_change: bool = False,
+    refused: str = "no rating is open for this episode: wait for the experimenter",
 ) -> RatingResult:
     """Store one answer, once.
 
@@ -61,7 +92,9 @@ def submit_rating(
 
     ``only_existing``: answer a retry of an already stored answer, refuse a new one (the
     tablet's rating is no longer open). ``close_open_rating``: in the same transaction, close
-    the session's open rating so the tablet locks again.
+    the session's open rating so the tablet locks again. ``allow_change``: an answer already
+    stored is changed (a new row superseding it) instead of refused; ``refused`` is the 409
+    detail when ``only_existing`` turns a new answer down.
     """
     lo, hi = scale
     if isinstance(value, bool) or not isinstance(value, int) or not lo <= value <= hi:
@@ -79,24 +112,21 @@ def submit_rating(
                             f"client_request_id {client_request_id!r} was already used for a "
                             "different answer",
                         )
-                    return RatingResult(_out(existing), created=False)
+                    return RatingResult(
+                        _out(existing, _superseded_by(s, existing.id)), created=False
+                    )
                 if only_existing:
-                    raise Conflict("no rating is open for this episode: wait for the experimenter")
+                    raise Conflict(refused)
                 sess = s.get(StudySession, session_id)
                 if sess is None:
                     raise NotFound(f"session {session_id} not found")
                 if episode_id is not None:
                     check_episode_in_session(s, episode_id, session_id)
-                earlier = s.scalar(
-                    select(Rating.id).where(
-                        Rating.session_id == session_id,
-                        Rating.episode_id.is_(None)
-                        if episode_id is None
-                        else Rating.episode_id == episode_id,
-                        Rating.item == item,
-                    )
-                )
-                if earlier is not None:
+                earlier = latest_answer(s, session_id, episode_id, item)
+                if earlier is not None and allow_change and earlier.value == value:
+                    # The same answer tapped again: nothing changes.
+                    return RatingResult(_out(earlier), created=False)
+                if earlier is not None and not allow_change:
                     what = f"episode {episode_id}" if episode_id is not None else "this session"
                     raise Conflict(f"{what} already has an answer for {item!r}")
                 r = Rating(
@@ -109,6 +139,7 @@ def submit_rating(
                     client_request_id=client_request_id,
                     source=source,
                     source_ref=source_ref,
+                    supersedes_id=earlier.id if earlier is not None else None,
                 )
                 s.add(r)
                 s.flush()
@@ -121,7 +152,8 @@ def submit_rating(
                     actor,
                     "rating",
                     f"session:{session_id}",
-                    {"rating_id": r.id, "item": item, "source": source, "source_ref": source_ref},
+                    {"rating_id": r.id, "item": item, "source": source, "source_ref": source_ref}
+                    | ({"supersedes_id": r.supersedes_id} if r.supersedes_id else {}),
                 )
                 return RatingResult(_out(r), created=True)
         except IntegrityError:
@@ -132,7 +164,7 @@ def submit_rating(
     raise AssertionError("unreachable")
 
 
-def _owner(s, episode_id: int) -> int | None:
+def _owner(s: Session, episode_id: int) -> int | None:
     return s.scalar(
         select(Section.session_id)
         .join(Trial, Trial.section_id == Section.id)
@@ -141,7 +173,7 @@ def _owner(s, episode_id: int) -> int | None:
     )
 
 
-def check_episode_in_session(s, episode_id: int, session_id: int) -> None:
+def check_episode_in_session(s: Session, episode_id: int, session_id: int) -> None:
     """NotFound for an unknown episode, Invalid for one of another session."""
     owner = _owner(s, episode_id)
     if owner is None:
@@ -155,11 +187,11 @@ def episode_session(db: Database, episode_id: int) -> int | None:
         return _owner(s, episode_id)
 
 
-def list_ratings(db: Database, session_id: int) -> list[dict]:
+def list_ratings(db: Database, session_id: int) -> list[dict[str, Any]]:
+    """Every row, superseded ones included (``superseded_by`` names the row replacing one)."""
     with db.read() as s:
-        return [
-            _out(r)
-            for r in s.scalars(
-                select(Rating).where(Rating.session_id == session_id).order_by(Rating.id)
-            )
-        ]
+        rows = list(
+            s.scalars(select(Rating).where(Rating.session_id == session_id).order_by(Rating.id))
+        )
+        by = {r.supersedes_id: r.id for r in rows if r.supersedes_id is not None}
+        return [_out(r, by.get(r.id)) for r in rows]

@@ -15,7 +15,7 @@ from typing import Any
 from app.config import ROOT
 from app.services.analyses import AnalysisSettings, evaluation, hbf_selection, rbf_interpreter
 from app.services.importer import import_dataset
-from app.services.published_reader import read_published
+from app.services.published_reader import PublishedDataset, read_published
 from app.storage.db import Database, migrate
 
 BcHook = Callable[[Database, dict[str, int], dict[str, Any]], dict[str, Any]]
@@ -91,7 +91,7 @@ def reproduce(
         bc_results = bc(db, ids, {"hbf": hbf}) if bc else None
         if bc_results:
             ev["imitation_error"] = bc_results
-        results = {
+        results: dict[str, Any] = {
             "generated": datetime.now(UTC).isoformat(),
             "code_version": code_version(),
             "data_dir": str(data_dir),
@@ -186,7 +186,7 @@ def reproduce(
         db.dispose()
 
 
-def _kinematics(data) -> dict[str, Any]:
+def _kinematics(data: PublishedDataset) -> dict[str, Any]:
     """The simulator's forward kinematics against the recorded robot hand (DATA-FORMAT.md §3)."""
     from app.domain.robots.pepper import fk_check
 

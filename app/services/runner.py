@@ -10,13 +10,13 @@ action is validated and applied inside one write transaction (the write lock ord
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.domain import session_flow as flow
-from app.domain.study import CONDITIONS_BY_KIND, StudyConfig, validate_condition
+from app.domain.study import CONDITIONS_BY_KIND, StudyConfig, StudyKind, validate_condition
 from app.services.errors import Conflict, Invalid, NotFound, ServiceError
 from app.services.importer import new_participant_code
 from app.services.ratings import check_episode_in_session
@@ -56,7 +56,9 @@ def create_study(
         raise Invalid(f"unknown study kind {kind!r}")
     # Plan one participant now, so an impossible configuration fails at creation, not later.
     try:
-        flow.plan_session(kind, config, 0, natural_trials=config.natural_trials)
+        flow.plan_session(
+            cast(StudyKind, kind), config, 0, natural_trials=config.natural_trials
+        )  # a kind of CONDITIONS_BY_KIND: checked above
     except (ValueError, KeyError) as e:
         raise Invalid(f"study configuration: {e}") from None
     with db.write() as s:
@@ -73,6 +75,10 @@ def _config(study: Study) -> StudyConfig:
     return StudyConfig.model_validate(study.config or {})
 
 
+def _kind(study: Study) -> StudyKind:
+    return cast(StudyKind, study.kind)  # create_study stores only the kinds StudyKind names
+
+
 def add_participant(
     db: Database, study_id: int, demographics: dict[str, str | None] | None, actor: str
 ) -> dict[str, Any]:
@@ -87,7 +93,7 @@ def add_participant(
             list(s.scalars(select(StudySession.id).where(StudySession.study_id == study_id)))
         )
         cfg = _config(study)
-        plan = flow.plan_session(study.kind, cfg, index, natural_trials=cfg.natural_trials)
+        plan = flow.plan_session(_kind(study), cfg, index, natural_trials=cfg.natural_trials)
         p = Participant(code=new_participant_code())
         s.add(p)
         s.flush()
@@ -135,15 +141,15 @@ def _load(s: Session, session_id: int, planless_ok: bool = False) -> Loaded:
     sess = s.get(StudySession, session_id)
     if sess is None:
         raise NotFound(f"session {session_id} not found")
-    study = s.get(Study, sess.study_id)
+    study = cast(Study, s.get(Study, sess.study_id))  # a session's study is never deleted
     cfg = _config(study)
     if sess.participant_index is None:
         if not planless_ok:
             raise Invalid("an imported session has no plan: it cannot be run")
-        plan = flow.SessionPlan(study.kind, 0, cfg.order_design, cfg.master_seed, 0.0, ())
+        plan = flow.SessionPlan(_kind(study), 0, cfg.order_design, cfg.master_seed, 0.0, ())
     else:
         plan = flow.plan_session(
-            study.kind, cfg, sess.participant_index, natural_trials=cfg.natural_trials
+            _kind(study), cfg, sess.participant_index, natural_trials=cfg.natural_trials
         )
     rows = s.execute(
         select(Section.position, Trial.position, Trial.id, Trial.status, Trial.skipped_reason)
@@ -176,7 +182,7 @@ def _load(s: Session, session_id: int, planless_ok: bool = False) -> Loaded:
     facts = flow.SessionFacts(
         consented=sess.consented_at is not None,
         consent_version=sess.consent_version,
-        status=sess.status,
+        status=cast(flow.SessionStatus, sess.status),  # only the flow's statuses are stored
         trials=trials,
         breaks_taken=frozenset(state.get("breaks_taken", [])),
         ended_reason=state.get("ended_reason"),
@@ -189,7 +195,8 @@ def _load(s: Session, session_id: int, planless_ok: bool = False) -> Loaded:
 def session_view(db: Database, session_id: int) -> dict[str, Any]:
     with db.read() as s:
         ld = _load(s, session_id)
-        participant = s.get(Participant, ld.session.participant_id)
+        # A session's participant and study are never deleted: s.get finds them (also below).
+        participant = cast(Participant, s.get(Participant, ld.session.participant_id))
         step = flow.next_step(ld.plan, ld.facts)
         return {
             "session_id": session_id,
@@ -202,12 +209,15 @@ def session_view(db: Database, session_id: int) -> dict[str, Any]:
             "plan": ld.plan.to_dict(),
             "open_rating": (ld.session.state or {}).get("open_rating"),
             "questionnaires": _config(ld.study).questionnaires,
-            # Only the token's hash is stored: a reload can say a tablet is paired, not show
-            # its link again (pairing again issues a new link and revokes the old one).
-            "tablet_paired": s.scalar(
-                select(func.count(TabletToken.id)).where(
-                    TabletToken.session_id == session_id, TabletToken.revoked_at.is_(None)
-                )
+            # Whether a tablet is paired; its link itself comes from GET /api/sessions/{id}/tablet
+            # (experimenters only), pairing again issues a new link and revokes the old one.
+            "tablet_paired": cast(  # a count is never None
+                int,
+                s.scalar(
+                    select(func.count(TabletToken.id)).where(
+                        TabletToken.session_id == session_id, TabletToken.revoked_at.is_(None)
+                    )
+                ),
             )
             > 0,
             "trial_id": ld.trial_ids.get(step.trial.key) if step.trial else None,
@@ -286,12 +296,12 @@ def _store(s: Session, ld: Loaded, after: flow.SessionFacts, a: flow.Action) -> 
     for key, tf in after.trials.items():
         was = before.trial(key)
         if tf.skipped and not was.skipped:
-            trial = s.get(Trial, ld.trial_ids[key])
+            trial = cast(Trial, s.get(Trial, ld.trial_ids[key]))  # a trial of the loaded plan
             trial.status, trial.skipped_reason = "skipped", tf.skipped
         excluded_before = {e.id for e in was.episodes if e.excluded}
         for ep in tf.episodes:
             if ep.excluded and ep.id not in excluded_before:
-                row = s.get(Episode, ep.id)
+                row = cast(Episode, s.get(Episode, ep.id))  # an episode of the loaded facts
                 row.excluded, row.excluded_reason = True, f"redo: {a.reason}"
     if after.breaks_taken != before.breaks_taken:
         state["breaks_taken"] = sorted(after.breaks_taken)
@@ -334,7 +344,7 @@ def open_questionnaire(db: Database, session_id: int, actor: str) -> list[str]:
         sess = s.get(StudySession, session_id)
         if sess is None:
             raise NotFound(f"session {session_id} not found")
-        blocks = _config(s.get(Study, sess.study_id)).questionnaires
+        blocks = _config(cast(Study, s.get(Study, sess.study_id))).questionnaires
         if not blocks:
             raise Invalid("this study has no questionnaire blocks")
         apply_in(s, session_id, flow.Action("open_questionnaire", blocks=tuple(blocks)), actor)
@@ -389,7 +399,7 @@ def study_overview(db: Database, study_id: int) -> dict[str, Any]:
         )
         rows = []
         for sess in sessions:
-            p = s.get(Participant, sess.participant_id)
+            p = cast(Participant, s.get(Participant, sess.participant_id))
             row = {
                 "session_id": sess.id,
                 "code": p.code,
@@ -426,7 +436,7 @@ def study_overview(db: Database, study_id: int) -> dict[str, Any]:
         }
         cfg = _config(study)
         try:
-            table = flow.order_table(study.kind, cfg, max(len(sessions), 1) + 3)
+            table = flow.order_table(_kind(study), cfg, max(len(sessions), 1) + 3)
         except (ValueError, KeyError) as e:
             table, health["orders_note"] = [], str(e)
         return {

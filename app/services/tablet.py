@@ -1,32 +1,57 @@
 """The participant's tablet: token links scoped to one session, and what a token may do.
 
-A token is random, shown once and stored as its sha256 only; it can ask what is open in its
-own session and answer that, nothing else. Unknown and revoked tokens are refused alike, so a
-guess learns nothing about which tokens once existed.
+A token is stored as its sha256 only; it can ask what is open in its own session and answer
+that, nothing else. Unknown and revoked tokens are refused alike, so a guess learns nothing
+about which tokens once existed.
+
+Showing the link again: a token issued with the server's secret key is the HMAC-SHA256 of a
+random per-pairing nonce under that key, and only the nonce is stored beside the hash. The
+experimenter's page can so rebuild the live link (and its QR code) after a reload, while a
+database dump without the secret key (APP_DATA_DIR/secret_key) still hands out no working
+link. Changing the secret key makes the links unshowable (they keep working: the hash is
+what is checked); pair again for a shown one.
+
+The tablet's polls record ``last_seen_at`` at most every :data:`SEEN_EVERY_S` seconds: the
+experimenter's "connected" indicator costs one small write every few seconds, not per poll.
+
+Changing an answer: the tablet's latest rating may be changed until the experimenter moves
+on, i.e. while no experimenter action on the session (a recording, opening the next rating,
+a pause, a break, the questionnaire…) was audited after it (:func:`changeable_rating`).
 """
 
 from __future__ import annotations
 
+import base64
 import hashlib
+import hmac
 import secrets
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
 from app.domain.questionnaires import get_block
 from app.domain.questionnaires import item as questionnaire_item
 from app.domain.session_flow import Action
 from app.services import runner
-from app.services.errors import Invalid, NotFound
-from app.services.ratings import LIKERT_ANCHORS, RatingResult, submit_rating
+from app.services.errors import Invalid, NotFound, ServiceError
+from app.services.ratings import LIKERT_ANCHORS, RatingResult, latest_answer, submit_rating
 from app.storage import audit
+from app.storage.audit import as_utc
 from app.storage.db import Database
-from app.storage.models import Rating, StudySession, TabletToken, utcnow
+from app.storage.models import AuditEvent, Rating, Study, StudySession, TabletToken, utcnow
 
 QUESTION = "How well did the robot perform the fist bump?"
 
 UNKNOWN_TOKEN = "unknown or revoked tablet link: ask the experimenter to pair again"
+MOVED_ON = (
+    "the experimenter has moved on: this answer can no longer be changed "
+    "(ask the experimenter to redo the trial)"
+)
+# A poll refreshes last_seen_at when the stored one is older than this.
+SEEN_EVERY_S = 3.0
+# The indicator says "connected" while the last poll is at most this old.
+CONNECTED_WITHIN_S = 10.0
 
 
 def _digest(token: str) -> str:
@@ -36,10 +61,24 @@ def _digest(token: str) -> str:
 # -- tokens -------------------------------------------------------------------------------------
 
 
-def issue_tablet_token(db: Database, session_id: int, actor: str) -> str:
-    token = secrets.token_urlsafe(24)
+def _link_token(secret: str, nonce: str) -> str:
+    mac = hmac.new(secret.encode(), b"tablet-link:" + nonce.encode(), hashlib.sha256).digest()
+    return base64.urlsafe_b64encode(mac).rstrip(b"=").decode()
+
+
+def issue_tablet_token(db: Database, session_id: int, actor: str, secret: str | None = None) -> str:
+    """A new token; with ``secret`` (the server's key) one :func:`pairing_status` can rebuild."""
+    nonce = secrets.token_hex(16) if secret else None
+    token = _link_token(secret, nonce) if secret and nonce else secrets.token_urlsafe(24)
     with db.write() as s:
-        s.add(TabletToken(token_sha256=_digest(token), session_id=session_id, created_by=actor))
+        s.add(
+            TabletToken(
+                token_sha256=_digest(token),
+                session_id=session_id,
+                created_by=actor,
+                link_nonce=nonce,
+            )
+        )
         audit.record(s, actor, "tablet_paired", f"session:{session_id}")
     return token
 
@@ -59,21 +98,73 @@ def revoke_tablet_tokens(db: Database, session_id: int, actor: str) -> int:
         return len(rows)
 
 
-def pair_tablet(db: Database, session_id: int, actor: str) -> str:
+def pair_tablet(db: Database, session_id: int, actor: str, secret: str | None = None) -> str:
     """A new token for the session; the links issued before stop working."""
     with db.read() as s:
         if s.get(StudySession, session_id) is None:
             raise NotFound(f"session {session_id} not found")
     revoke_tablet_tokens(db, session_id, actor)
-    return issue_tablet_token(db, session_id, actor)
+    return issue_tablet_token(db, session_id, actor, secret)
 
 
-def tablet_token(db: Database, token: str) -> tuple[int, int]:
-    """(session id, token row id) of a live tablet token; NotFound for any other."""
+def _live_token(s: Session, session_id: int) -> TabletToken | None:
+    return s.scalar(
+        select(TabletToken)
+        .where(TabletToken.session_id == session_id, TabletToken.revoked_at.is_(None))
+        .order_by(TabletToken.id.desc())
+        .limit(1)
+    )
+
+
+def pairing_status(db: Database, session_id: int, secret: str) -> dict[str, Any]:
+    """For the experimenter's page: the live link's token (None when there is none or it
+    cannot be rebuilt), when the tablet last polled and when it last answered."""
+    with db.read() as s:
+        if s.get(StudySession, session_id) is None:
+            raise NotFound(f"session {session_id} not found")
+        row = _live_token(s, session_id)
+        if row is None:
+            return {"paired": False, "token": None, "last_seen_at": None, "answered_at": None}
+        token = _link_token(secret, row.link_nonce) if row.link_nonce else None
+        if token is not None and _digest(token) != row.token_sha256:
+            token = None  # issued under another secret key: it works but cannot be shown
+        answered = s.scalar(
+            select(Rating.created_at)
+            .where(
+                Rating.session_id == session_id,
+                Rating.source_ref == f"tablet_token:{row.id}",
+            )
+            .order_by(Rating.id.desc())
+            .limit(1)
+        )
+        return {
+            "paired": True,
+            "token": token,
+            "last_seen_at": as_utc(row.last_seen_at) if row.last_seen_at else None,
+            "answered_at": as_utc(answered) if answered else None,
+        }
+
+
+def tablet_token(db: Database, token: str, seen: bool = False) -> tuple[int, int]:
+    """(session id, token row id) of a live tablet token; NotFound for any other.
+
+    ``seen``: a poll; refresh the token's ``last_seen_at`` if it is older than
+    :data:`SEEN_EVERY_S` (one conditional write every few seconds, none in between)."""
     with db.read() as s:
         row = s.scalar(select(TabletToken).where(TabletToken.token_sha256 == _digest(token)))
     if row is None or row.revoked_at is not None:
         raise NotFound(UNKNOWN_TOKEN)
+    now = utcnow()
+    if seen and (
+        row.last_seen_at is None or (now - as_utc(row.last_seen_at)).total_seconds() >= SEEN_EVERY_S
+    ):
+        with db.write() as s:
+            s.execute(
+                update(TabletToken)
+                .where(TabletToken.id == row.id)
+                .values(last_seen_at=now)
+                .execution_options(synchronize_session=False)
+            )
     return row.session_id, row.id
 
 
@@ -103,17 +194,81 @@ def _open_questionnaire(db: Database, session_id: int) -> list[str]:
 def _answered(db: Database, session_id: int) -> list[str]:
     with db.read() as s:
         return sorted(
-            s.scalars(
-                select(Rating.item).where(
-                    Rating.session_id == session_id, Rating.episode_id.is_(None)
+            set(
+                s.scalars(
+                    select(Rating.item).where(
+                        Rating.session_id == session_id, Rating.episode_id.is_(None)
+                    )
                 )
             )
         )
 
 
+# Audit events that do not move the session on: (re)pairing the tablet.
+_NOT_MOVING_ON = ("tablet_paired", "tablet_revoked")
+# How far back (in audit events, all targets) the tablet's last answer is looked for: an
+# answer further back has certainly been moved on from. Bounds the poll's cost.
+_AUDIT_WINDOW = 1000
+
+
+def _changeable(s: Session, session_id: int) -> Rating | None:
+    """The tablet's episode rating that may still be changed, or None.
+
+    Walking the session's audit events back from the newest: events of the tablet itself and
+    (re)pairing are passed over; the first other event decides. The tablet's own ``rating``
+    of an episode: that answer (its latest row) may be changed. Anything else — an action of
+    the experimenter (recording, opening a rating or the questionnaire, pause, break,
+    finish…), an experimenter's rating, a questionnaire answer — means the session has
+    moved on."""
+    last = s.scalar(select(AuditEvent.id).order_by(AuditEvent.id.desc()).limit(1)) or 0
+    events = s.execute(
+        select(AuditEvent.actor, AuditEvent.action, AuditEvent.details)
+        .where(AuditEvent.id > last - _AUDIT_WINDOW, AuditEvent.target == f"session:{session_id}")
+        .order_by(AuditEvent.id.desc())
+    )
+    for actor, action, details in events:
+        tablet = actor.startswith("tablet:")
+        if action in _NOT_MOVING_ON or (tablet and action != "rating"):
+            continue
+        if not tablet:
+            return None
+        rid = (details or {}).get("rating_id")
+        r = s.get(Rating, rid) if isinstance(rid, int) else None
+        if r is None or r.episode_id is None:
+            return None
+        return latest_answer(s, session_id, r.episode_id, r.item)
+    return None
+
+
+def changeable_rating(db: Database, session_id: int) -> Rating | None:
+    with db.read() as s:
+        r = _changeable(s, session_id)
+        if r is not None:
+            s.expunge(r)
+        return r
+
+
+def _guided_instruction(db: Database, session_id: int) -> str | None:
+    """The participant's instruction of the current guided trial, while it waits to be
+    recorded (or re-recorded): what the experimenter is told the participant reads."""
+    try:
+        view = runner.session_view(db, session_id)
+    except ServiceError:
+        return None  # an imported session has no plan
+    step = view["step"]
+    trial = step.get("trial") or {}
+    if step["kind"] in ("instructions", "record") and str(trial.get("condition", "")).startswith(
+        "guided"
+    ):
+        return str(trial.get("participant_instructions") or "") or None
+    return None
+
+
 def tablet_state(db: Database, token: str) -> dict[str, Any]:
-    """What the tablet shows now: the open questionnaire, else the open rating, else a lock."""
-    sid = tablet_session(db, token)
+    """What the tablet shows now: the open questionnaire, else the open rating, else the
+    answer just given (while it may be changed), else the guided trial's instruction, else the
+    closing screen once the session is over, else a lock. Each poll counts as "seen"."""
+    sid, _ = tablet_token(db, token, seen=True)
     blocks = _open_questionnaire(db, sid)
     if blocks:
         return {
@@ -123,7 +278,26 @@ def tablet_state(db: Database, token: str) -> dict[str, Any]:
         }
     open_ = _open_rating(db, sid)
     if not open_:
-        return {"open": False}
+        ch = changeable_rating(db, sid)
+        if ch is not None and ch.episode_id is not None:
+            return {
+                "open": False,
+                "episode_id": ch.episode_id,
+                "item": ch.item,
+                "question": QUESTION,
+                "anchors": LIKERT_ANCHORS,
+                "answer": {"value": ch.value, "rating_id": ch.id, "changeable": True},
+            }
+        with db.read() as s:
+            sess = s.get(StudySession, sid)
+            status = sess.status if sess else None
+            # Only HBF collection has guided trials: other studies skip deriving the step.
+            study = s.get(Study, sess.study_id) if sess else None
+            guided = study is not None and study.kind == "hbf_collection"
+        if status in ("completed", "ended_early"):
+            return {"open": False, "finished": True}
+        instruction = _guided_instruction(db, sid) if guided else None
+        return {"open": False, "instruction": instruction} if instruction else {"open": False}
     return {
         "open": True,
         "episode_id": open_["episode_id"],
@@ -136,12 +310,22 @@ def tablet_state(db: Database, token: str) -> dict[str, Any]:
 def rate(
     db: Database, token: str, value: int, client_request_id: str, episode_id: int
 ) -> RatingResult:
-    """The tablet's rating of ``episode_id``; closes the open rating so the tablet locks."""
+    """The tablet's rating of ``episode_id``; closes the open rating so the tablet locks.
+
+    While the experimenter has not moved on (:func:`_changeable`), a new answer to the rating
+    just given changes it: a new row superseding the earlier one."""
     sid, token_id = tablet_token(db, token)
     open_ = _open_rating(db, sid)
     item = (open_ or {}).get("item", "performance")
     is_open = open_["episode_id"] == episode_id if open_ else False
-    # Not open (any more): only a retry of an answer stored before it closed is answered.
+    change = None if is_open else changeable_rating(db, sid)
+    if change is not None and change.episode_id == episode_id:
+        item = change.item
+    else:
+        change = None
+    with db.read() as s:
+        answered = not is_open and latest_answer(s, sid, episode_id, item) is not None
+    # Not open (any more) and not changeable: only a retry of a stored answer is answered.
     return submit_rating(
         db,
         sid,
@@ -150,10 +334,14 @@ def rate(
         episode_id,
         item,
         actor=f"tablet:{token_id}",
-        only_existing=not is_open,
+        only_existing=not is_open and change is None,
         close_open_rating=is_open,
         source="tablet",
         source_ref=f"tablet_token:{token_id}",
+        allow_change=change is not None,
+        refused=MOVED_ON
+        if answered
+        else "no rating is open for this episode: wait for the experimenter",
     )
 
 
@@ -174,6 +362,8 @@ def answer(db: Database, token: str, item: str, value: int, client_request_id: s
         item,
         actor=f"tablet:{token_id}",
         only_existing=block.id not in open_blocks,
+        # While its block is open, an item answered again is changed (a superseding row).
+        allow_change=block.id in open_blocks,
         scale=(block.scale_min, block.scale_max),
         source="tablet",
         source_ref=f"tablet_token:{token_id}",

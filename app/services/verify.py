@@ -13,11 +13,14 @@ from __future__ import annotations
 import hashlib
 import json
 import zipfile
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any, cast
 
 from sqlalchemy import func, select
+from sqlalchemy.orm import Session
 
 from app.domain.study import episode_hash
 from app.storage import audit, ledger, repo
@@ -39,7 +42,9 @@ class Report:
     rows: int = 0
 
 
-def check_database(db: Database, expect: list[str] = (), heads_log: Path | None = None) -> Report:
+def check_database(
+    db: Database, expect: Sequence[str] = (), heads_log: Path | None = None
+) -> Report:
     """Problems found, first broken link first; empty when everything holds."""
     rep = Report()
     with db.read() as s:
@@ -71,13 +76,13 @@ def check_database(db: Database, expect: list[str] = (), heads_log: Path | None 
     return rep
 
 
-def _episodes(s) -> list[str]:
+def _episodes(s: Session) -> list[str]:
     problems: list[str] = []
     ids = list(
         s.scalars(select(Episode.id).where(Episode.content_hash.is_not(None)).order_by(Episode.id))
     )
     for eid in ids:
-        ep = s.get(Episode, eid)
+        ep = cast(Episode, s.get(Episode, eid))  # eid was just read from the table
         arrays = repo.episode_arrays(s, eid, HASHED_FIELDS)
         got = episode_hash({k: arrays[k] for k in HASHED_FIELDS})
         if got != ep.content_hash:
@@ -93,7 +98,7 @@ def verify_database(db: Database) -> list[str]:
     return check_database(db).problems
 
 
-def read_heads(path: Path | None) -> list[dict]:
+def read_heads(path: Path | None) -> list[dict[str, Any]]:
     if path is None or not path.is_file():
         return []
     out = []

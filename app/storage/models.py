@@ -23,6 +23,7 @@ from sqlalchemy import (
     Text,
     UniqueConstraint,
 )
+from sqlalchemy import false as sa_false
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from app.domain.tasks import FISTBUMP
@@ -203,6 +204,12 @@ class Rating(Base):
     # "experimenter" (source_ref the account name) or "import" (source_ref the file).
     source: Mapped[str] = mapped_column(String(20), default="tablet", server_default="tablet")
     source_ref: Mapped[str | None] = mapped_column(String(120))
+    # A changed answer is a new row naming the one it replaces; both are kept, and the
+    # effective answer of an (episode, item) is the row nothing supersedes. Unique: a row is
+    # superseded at most once, so two concurrent changes cannot both replace it.
+    supersedes_id: Mapped[int | None] = mapped_column(
+        ForeignKey("rating.id", ondelete="SET NULL"), unique=True
+    )
     __table_args__ = (
         CheckConstraint("value >= scale_min AND value <= scale_max", name="ck_rating_range"),
         Index("ix_rating_session", "session_id"),
@@ -268,6 +275,10 @@ class BCModel(Base):
     train_seconds: Mapped[float] = mapped_column(Float, default=0.0)
     code_version: Mapped[str] = mapped_column(String(64), default="unknown")
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    # The experimenter's own words about the model, and whether the lists hide it (an archived
+    # model stays loadable: studies that used it keep their record).
+    note: Mapped[str | None] = mapped_column(Text)
+    archived: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sa_false())
 
 
 ROLES = ("admin", "experimenter")
@@ -312,6 +323,12 @@ class TabletToken(Base):
     created_by: Mapped[str] = mapped_column(String(80))
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     revoked_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    # The link is the HMAC of this nonce under the server's secret key (app.services.tablet):
+    # the experimenter's page can show it again, a database dump alone cannot rebuild it.
+    # None for links issued before revision 0009 (their token is random: not shown again).
+    link_nonce: Mapped[str | None] = mapped_column(String(64))
+    # The tablet's last poll, written at most every few seconds (the "connected" indicator).
+    last_seen_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
 
 
 STUDY_ROLES = ("owner", "experimenter", "viewer")

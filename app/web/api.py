@@ -87,6 +87,10 @@ class RatingOut(BaseModel):
     source_ref: str | None = Field(
         None, description="tablet_token:ID for a tablet, the account name for an experimenter"
     )
+    supersedes_id: int | None = Field(None, description="the earlier answer this one changed")
+    superseded_by: int | None = Field(
+        None, description="the later answer that changed this one (None: this one stands)"
+    )
 
 
 @router.get("/studies", response_model=list[StudyOut])

@@ -6,6 +6,7 @@ long as the app runs: it starts queued jobs left by a restart and then every few
 
 from __future__ import annotations
 
+import secrets
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -47,6 +48,17 @@ class TrainRequest(BaseModel):
     datasets: list[str] = Field(default_factory=lambda: ["natural", "guided"], min_length=1)
     seeds: list[int] = Field(default_factory=lambda: [0], min_length=1, max_length=10)
     epochs: int = Field(500, ge=1, le=5000)
+    client_request_id: str | None = Field(
+        None,
+        max_length=80,
+        description="one per form render: a repeated POST with it returns the first job",
+    )
+
+
+class ModelUpdate(BaseModel):
+    name: str | None = Field(None, min_length=1, max_length=120)
+    note: str | None = Field(None, max_length=2000)
+    archived: bool | None = None
 
 
 class JobOut(BaseModel):
@@ -88,6 +100,8 @@ class BCModelOut(BaseModel):
     train_seconds: float
     code_version: str
     created_at: str | None
+    note: str | None = None
+    archived: bool = Field(False, description="hidden from the lists; still loadable")
 
 
 @router.post(
@@ -101,12 +115,15 @@ def start_training(
     request: Request, body: TrainRequest, db: DbDep, user: UserDep
 ) -> dict[str, Any]:
     access.require_training(db, user, body.study_id)
+    params = body.model_dump()
+    if not params.get("client_request_id"):
+        params.pop("client_request_id", None)
     return bc_training.start_training(
         db,
         body.study_id,
         body.datasets,
         body.seeds,
-        body.model_dump(),
+        params,
         _queue(request),
         actor=user.username,
         owner=user.username,
@@ -163,10 +180,35 @@ def models(db: DbDep, user: UserDep) -> list[dict[str, Any]]:
     return access.only_visible(db, user, bc_training.list_models(db), key="study_id")
 
 
+@router.patch(
+    "/api/bc/models/{model_id}",
+    tags=["api"],
+    response_model=BCModelOut,
+    responses={404: {"model": ErrorOut}},
+)
+def update_model(model_id: int, body: ModelUpdate, db: DbDep, user: UserDep) -> dict[str, Any]:
+    """Rename a model, write its note, archive it (hidden from the lists) or restore it: who
+    may cancel or retry the job that trained it may (a model of no job: the study's
+    experimenters)."""
+    m = bc_training.get_model(db, model_id)
+    if m["job_id"] is not None:
+        access.require_job(db, user, m["job_id"], "train")
+    else:
+        access.require(db, user, m["study_id"], "experimenter")
+    return bc_training.update_model(
+        db, model_id, user.username, name=body.name, note=body.note, archived=body.archived
+    )
+
+
 @router.get("/bc", response_class=HTMLResponse, include_in_schema=False)
-def bc_page(request: Request, db: DbDep, user: UserDep) -> HTMLResponse:
+def bc_page(
+    request: Request, db: DbDep, user: UserDep, show_archived: bool = False
+) -> HTMLResponse:
     data = bc_training.overview(db, queue=_queue(request))
     data["models"] = access.only_visible(db, user, data["models"], key="study_id")
+    n_archived = sum(1 for m in data["models"] if m["archived"])
+    if not show_archived:
+        data["models"] = [m for m in data["models"] if not m["archived"]]
     data["jobs"] = access.only_visible(db, user, data["jobs"], key=access.job_row_study)
     data["studies"] = access.only_visible(db, user, data["studies"])
     models_ = [
@@ -190,10 +232,13 @@ def bc_page(request: Request, db: DbDep, user: UserDep) -> HTMLResponse:
         request,
         "bc.html",
         {
+            "request_id": secrets.token_urlsafe(12),
+            "show_archived": show_archived,
             "models": models_,
             "jobs": data["jobs"],
             "chart": chart,
             "studies": data["studies"],
             "queue": data["queue"],
+            "n_archived": n_archived,
         },
     )

@@ -1,4 +1,5 @@
-"""Errors as JSON with a precise ``detail`` string (and the field-level list beside it).
+"""Errors as JSON with a precise ``detail`` string (and the field-level list beside it), and
+as a page with a sentence and a way back where a browser asked for a page (``wants_html``).
 
 The OpenAPI schema states every status the app answers with: FastAPI's own 422 entry
 describes ``detail`` as a list, which is not what this app sends, so ``install`` replaces it
@@ -15,7 +16,7 @@ from fastapi import FastAPI, Request, Response
 from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import JSONResponse
+from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.routing import APIRoute
 from pydantic import BaseModel, Field
 from sqlalchemy.exc import DataError
@@ -67,6 +68,75 @@ def _loc(loc: tuple[Any, ...]) -> str:
 
 SMALL_BODY_BYTES = 1024 * 1024  # JSON and form bodies; uploads have their own limit
 
+# One plain sentence per status for the error page; the precise detail follows it.
+HEADLINES: dict[int, str] = {
+    400: "The request could not be read.",
+    401: "You are not logged in.",
+    403: "You may not do that here.",
+    404: "There is nothing at this address.",
+    405: "This address does not take that kind of request.",
+    409: "That cannot be done in the current state.",
+    413: "What was sent is too large.",
+    422: "Something in the request is not valid.",
+    429: "Too many requests at once: wait a little and try again.",
+}
+
+
+def wants_html(request: Request) -> bool:
+    """A page request from a browser: not the JSON API, and the client asked for HTML."""
+    path = request.url.path
+    if path.startswith("/api/") or path in ("/openapi.json", "/docs"):
+        return False
+    return "text/html" in request.headers.get("accept", "")
+
+
+def _field_sentence(e: dict[str, Any]) -> str:
+    """One validation problem in words (no Pydantic jargon)."""
+    loc = [str(x) for x in e.get("loc", ()) if x not in ("body", "query", "path", "form")]
+    field = loc[-1].replace("_", " ") if loc else "the request"
+    got = e.get("input")
+    kind = str(e.get("type") or "")
+    shown = f"“{got}”" if isinstance(got, str | int | float) else "the value given"
+    if kind.startswith("int_") or kind == "int_parsing":
+        return f"{field}: {shown} is not a whole number."
+    if kind.startswith("float_"):
+        return f"{field}: {shown} is not a number."
+    if kind == "missing":
+        return f"{field}: this is required."
+    if kind == "too_short":
+        return f"{field}: give at least one value."
+    return f"{field}: {e.get('msg', 'not valid')}."
+
+
+def _back(request: Request) -> tuple[str, str]:
+    """Where the error page's link leads: the page a form came from, else the study list."""
+    path = request.url.path.rstrip("/")
+    if request.method == "POST" and path.endswith("/new"):
+        return path, "Back to the form"
+    if path.startswith("/sessions/") or path.startswith("/studies/"):
+        return "/", "Back to the studies"
+    if path.startswith("/bc"):
+        return "/bc", "Back to the BC models"
+    return "/", "Back to the studies"
+
+
+def error_page(request: Request, status: int, sentences: list[str]) -> HTMLResponse:
+    from app.web.pages import templates
+
+    href, label = _back(request)
+    return templates.TemplateResponse(
+        request,
+        "error.html",
+        {
+            "status": status,
+            "headline": HEADLINES.get(status, "Something went wrong."),
+            "sentences": [s for s in sentences if s],
+            "back_href": href,
+            "back_label": label,
+        },
+        status_code=status,
+    )
+
 
 def install(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
@@ -75,7 +145,14 @@ def install(app: FastAPI) -> None:
             # Starlette's body limit: say which limit, so a client knows what to send.
             limit = request.scope.get("starlette.max_body_size")
             detail = f"request body larger than the limit of {limit} bytes for this route"
+            if wants_html(request):
+                return error_page(request, 413, [detail])
             return JSONResponse({"detail": detail}, status_code=413)
+        if wants_html(request) and exc.status_code >= 400:
+            detail = exc.detail if isinstance(exc.detail, str) else ""
+            if exc.status_code == 404 and detail == "Not Found":
+                detail = f"{request.url.path} is not a page of this app."
+            return error_page(request, exc.status_code, [detail])
         return await http_exception_handler(request, exc)
 
     app.openapi = lambda: document(app)  # type: ignore[method-assign]
@@ -96,12 +173,21 @@ def install(app: FastAPI) -> None:
         )
 
     @app.exception_handler(ServiceError)
-    async def _refused(_request: Request, exc: ServiceError) -> JSONResponse:
+    async def _refused(request: Request, exc: ServiceError) -> Response:
         # The one place a service's refusal becomes an HTTP answer: its kind names the status.
+        if wants_html(request):
+            return error_page(request, exc.status, [str(exc.detail).splitlines()[0]])
         return JSONResponse(status_code=exc.status, content={"detail": exc.detail})
 
     @app.exception_handler(RequestValidationError)
-    async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
+    async def _validation(request: Request, exc: RequestValidationError) -> Response:
+        if wants_html(request):
+            found = [dict(e) for e in exc.errors()]
+            status = 422
+            if any(e.get("loc", ("",))[0] == "path" for e in found):
+                # /studies/abc names nothing that can exist: no such page.
+                status = 404
+            return error_page(request, status, [_field_sentence(e) for e in found])
         errors = []
         for e in exc.errors():
             item = {"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type")}

@@ -7,8 +7,8 @@ from typing import Any, Literal
 
 import httpx
 from fastapi import APIRouter, Form, HTTPException, Request
-from fastapi.responses import HTMLResponse, RedirectResponse, StreamingResponse
-from pydantic import BaseModel, Field
+from fastapi.responses import HTMLResponse, RedirectResponse, Response, StreamingResponse
+from pydantic import BaseModel, Field, ValidationError
 
 from app import signing
 from app.domain import session_flow as flow
@@ -396,39 +396,108 @@ def controller_page(request: Request, user: UserDep, page: str = "live") -> Redi
     return RedirectResponse(f"{_controller(request)}{path}?ticket={ticket}", status_code=303)
 
 
-@router.get("/studies/new", response_class=HTMLResponse, include_in_schema=False)
-def new_study_form(request: Request, db: DbDep, user: UserDep) -> HTMLResponse:
+NEW_STUDY_DEFAULTS = {
+    "name": "",
+    "kind": "hbf_collection",
+    "r_div": "0.5",
+    "order_design": "williams",
+    "master_seed": "0",
+    "natural_trials": "1",
+    "natural_model": "",
+    "guided_model": "",
+}
+
+
+def _study_form(
+    request: Request,
+    db: DbDep,
+    user: UserDep,
+    values: dict[str, str] | None = None,
+    errors: dict[str, str] | None = None,
+) -> HTMLResponse:
     models = access.only_visible(db, user, bc_training.list_models(db), key="study_id")
     return templates.TemplateResponse(
-        request, "study_new.html", {"models": models, "csrf": user.csrf}
+        request,
+        "study_new.html",
+        {
+            "models": [m for m in models if not m.get("archived")],
+            "csrf": user.csrf,
+            "values": {**NEW_STUDY_DEFAULTS, **(values or {})},
+            "errors": errors or {},
+        },
+        status_code=422 if errors else 200,
     )
+
+
+@router.get("/studies/new", response_class=HTMLResponse, include_in_schema=False)
+def new_study_form(request: Request, db: DbDep, user: UserDep) -> HTMLResponse:
+    return _study_form(request, db, user)
+
+
+def _parse_number(raw: str, kind: type, what: str, errors: dict[str, str], field: str) -> Any:
+    try:
+        return kind(raw.strip())
+    except ValueError:
+        errors[field] = f"“{raw}” is not {what}."
+        return None
 
 
 @router.post("/studies/new", response_class=RedirectResponse, include_in_schema=False)
 def new_study(
+    request: Request,
     db: DbDep,
     user: UserDep,
-    name: str = Form(...),
-    kind: str = Form(...),
-    r_div: float = Form(0.5),
+    name: str = Form(""),
+    kind: str = Form(""),
+    r_div: str = Form("0.5"),
     order_design: str = Form("williams"),
-    master_seed: int = Form(0),
-    natural_trials: int = Form(1),
-    natural_model: int | None = Form(None),
-    guided_model: int | None = Form(None),
-) -> RedirectResponse:
-    models = {k: v for k, v in (("natural", natural_model), ("guided", guided_model)) if v}
+    master_seed: str = Form("0"),
+    natural_trials: str = Form("1"),
+    natural_model: str = Form(""),
+    guided_model: str = Form(""),
+) -> Response:
+    """The form's fields arrive as text and are checked here, so a wrong one comes back next to
+    its field with every value kept (not as a page of validation errors)."""
+    values = {
+        "name": name, "kind": kind, "r_div": r_div, "order_design": order_design,
+        "master_seed": master_seed, "natural_trials": natural_trials,
+        "natural_model": natural_model, "guided_model": guided_model,
+    }  # fmt: skip
+    errors: dict[str, str] = {}
+    if not name.strip():
+        errors["name"] = "Give the study a name."
+    r = _parse_number(r_div, float, "a number", errors, "r_div")
+    seed = _parse_number(master_seed, int, "a whole number", errors, "master_seed")
+    if seed is not None and seed < 0:
+        errors["master_seed"] = "The seed must be 0 or more."
+    trials = _parse_number(natural_trials, int, "a whole number", errors, "natural_trials")
+    picked: dict[str, int] = {}
+    for ds, raw in (("natural", natural_model), ("guided", guided_model)):
+        if raw.strip():
+            mid = _parse_number(raw, int, "a model id", errors, f"{ds}_model")
+            if mid:
+                picked[ds] = mid
+    if errors:
+        return _study_form(request, db, user, values, errors)
     try:
         cfg = StudyConfig(
-            r_div=r_div,
+            r_div=r,
             order_design=order_design,  # type: ignore[arg-type]
-            master_seed=master_seed,
-            natural_trials=natural_trials,
-            models=models,
+            master_seed=seed,
+            natural_trials=trials,
+            models=picked,
         )
         sid = runner.create_study(db, name, kind, cfg, user.username, owner_id=user.id)
+    except ValidationError as e:
+        for err in e.errors():
+            field = str(err["loc"][0]) if err.get("loc") else "name"
+            field = field if field in NEW_STUDY_DEFAULTS else "name"
+            errors.setdefault(field, str(err.get("msg", "not valid")).removeprefix("Value error, "))
+        return _study_form(request, db, user, values, errors)
     except ValueError as e:
-        raise HTTPException(422, str(e).splitlines()[0]) from None
+        where = "kind" if "kind" in str(e) or "template" in str(e) else "name"
+        errors[where] = str(e).splitlines()[0]
+        return _study_form(request, db, user, values, errors)
     return RedirectResponse(f"/studies/{sid}", status_code=303)
 
 

@@ -1,8 +1,13 @@
 """The participant's tablet: paired by a token link, never logged in.
 
-The token allows exactly two things for its own session: asking whether a rating is open
-(and its question), and submitting that rating. Nothing about trajectories, other sessions or
-other participants can be read with it.
+The token allows exactly two things for its own session: asking what the tablet shows now
+(an open rating and its question, the answer just given while it may be changed, a guided
+trial's instruction, the questionnaire, the closing screen), and submitting answers. Nothing
+about trajectories, other sessions or other participants can be read with it.
+
+The experimenter's page reads the live link again (``GET /api/sessions/{id}/tablet``: see
+app.services.tablet for how it is rebuilt from the secret key) with a connected indicator fed
+by the tablet's polls.
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from app.services import access, runner
 from app.services import tablet as tablets
 from app.services.errors import NotFound
 from app.services.ratings import LIKERT_ANCHORS
+from app.storage.models import utcnow
 from app.web.deps import DbDep, UserDep
 from app.web.errors import ErrorOut
 from app.web.pages import templates
@@ -66,6 +72,13 @@ class TabletState(BaseModel):
     # End-of-session questionnaire: the blocks open now and the item ids already answered.
     questionnaire: list[dict] | None = None
     answered: list[str] = Field(default_factory=list)
+    # The answer just given (open is False): shown with a way to change it until the
+    # experimenter moves on.
+    answer: dict[str, Any] | None = None
+    # The instruction of the current guided trial, for the participant to read.
+    instruction: str | None = None
+    # The session is over: the tablet shows its closing screen.
+    finished: bool = False
 
 
 class TabletAnswer(BaseModel):
@@ -97,6 +110,8 @@ class TabletAnswerOut(BaseModel):
     created_at: str | None
     source: str | None
     source_ref: str | None
+    supersedes_id: int | None = Field(None, description="the earlier answer this one changed")
+    superseded_by: int | None = None
 
 
 @router.get("/t/{token}", response_class=HTMLResponse, include_in_schema=False)
@@ -161,6 +176,17 @@ class TabletPairing(BaseModel):
     qr_svg: str = Field(description="the link as a QR code (SVG)")
 
 
+class TabletStatus(BaseModel):
+    paired: bool = Field(description="a live tablet link exists for this session")
+    url: str | None = Field(None, description="the live link (None: unpaired, or not showable)")
+    qr_svg: str | None = None
+    last_seen_at: str | None = Field(None, description="the tablet's last poll (UTC)")
+    seen_ago_s: float | None = Field(None, description="seconds since that poll")
+    connected: bool = Field(False, description="it polled within the last few seconds")
+    answered_at: str | None = Field(None, description="its latest answer (UTC)")
+    indicator: str = Field(description="the indicator's words, as the session page shows them")
+
+
 class TabletsRevoked(BaseModel):
     revoked: int = Field(description="how many live tablet links were revoked")
 
@@ -187,9 +213,60 @@ def _qr_svg(url: str) -> str:
 )
 def pair_tablet(request: Request, session_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
     access.require_session(db, user, session_id, "experimenter")
-    token = tablets.pair_tablet(db, session_id, user.username)
-    url = str(request.base_url).rstrip("/") + f"/t/{token}"
+    token = tablets.pair_tablet(db, session_id, user.username, _secret(request))
+    url = _link(request, token)
     return {"url": url, "token": token, "qr_svg": _qr_svg(url)}
+
+
+def _secret(request: Request) -> str:
+    return str(request.app.state.settings.secret_key)
+
+
+def _link(request: Request, token: str) -> str:
+    return str(request.base_url).rstrip("/") + f"/t/{token}"
+
+
+def _ago(seconds: float) -> str:
+    s = int(seconds)
+    return f"{s} s ago" if s < 120 else f"{s // 60} min ago"
+
+
+@experimenter.get(
+    "/api/sessions/{session_id}/tablet",
+    response_model=TabletStatus,
+    responses={404: {"model": ErrorOut}},
+)
+def tablet_status(request: Request, session_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    """The live link and QR code again (after a reload), and whether the tablet is there."""
+    access.require_session(db, user, session_id, "experimenter")
+    st = tablets.pairing_status(db, session_id, _secret(request))
+    if not st["paired"]:
+        return {"paired": False, "indicator": "no tablet paired"}
+    now = utcnow()
+    seen, answered = st["last_seen_at"], st["answered_at"]
+    ago = (now - seen).total_seconds() if seen else None
+    connected = ago is not None and ago <= tablets.CONNECTED_WITHIN_S
+    if ago is None:
+        words = "paired, not connected yet (open the link on the tablet)"
+    elif connected:
+        words = "tablet connected"
+    else:
+        words = f"tablet last seen {_ago(ago)}"
+    if answered is not None:
+        words += f" · answered {_ago((now - answered).total_seconds())}"
+    url = _link(request, st["token"]) if st["token"] else None
+    if url is None:
+        words += " · this link cannot be shown again: pair again for a new one"
+    return {
+        "paired": True,
+        "url": url,
+        "qr_svg": _qr_svg(url) if url else None,
+        "last_seen_at": seen.isoformat() if seen else None,
+        "seen_ago_s": round(ago, 1) if ago is not None else None,
+        "connected": connected,
+        "answered_at": answered.isoformat() if answered else None,
+        "indicator": words,
+    }
 
 
 @experimenter.delete("/api/sessions/{session_id}/tablet", response_model=TabletsRevoked)
