@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 PIPC := $(PIP) install -q -c constraints.txt
 
-.PHONY: run test setup setup-dev serve controller bench lint format clean
+.PHONY: run test test-rest test-all setup setup-dev serve controller bench lint format clean screenshots
 
 $(VENV)/.run: pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -34,14 +34,27 @@ run: setup
 controller: setup
 	$(PY) -m app controller
 
-# Every core for the suite; the load and crash harnesses measure timing under a load they make
-# themselves, so they run after it, alone.
+# Two halves, both run by .ci/run. `make test` is the quick suite (under 4 minutes on 2 cores):
+# every test but the browser walks (markers: browser), the tests over 3 s (slow) and the load
+# and crash harnesses. `make test-rest` runs those: the browser and slow tests on every core,
+# then the load and crash harnesses alone, since they measure timing under a load they make
+# themselves. `make test-all` is both.
+QUICK := not slow and not browser and not load and not crash
 test: setup-dev
-	$(PY) -m pytest -q -n auto -m "not load and not crash"
+	$(PY) -m pytest -q -n auto -m "$(QUICK)"
+
+test-rest: setup-dev
+	$(PY) -m pytest -q -n auto -m "(slow or browser) and not load and not crash"
 	$(PY) -m pytest -q -m "load or crash"
+
+test-all: test test-rest
 
 bench: setup-dev
 	$(PY) scripts/bench.py
+
+# A PNG of every page and each page's server time (published data loaded) into var/screenshots/.
+screenshots: setup-dev
+	$(PY) scripts/screenshots.py
 
 lint: setup-dev
 	$(VENV)/bin/ruff check .

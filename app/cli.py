@@ -242,6 +242,82 @@ def cmd_run_job(args: argparse.Namespace) -> int:
     return 0 if job["status"] in ("done", "cancelled") else 1
 
 
+def cmd_screen(args: argparse.Namespace) -> int:
+    import json
+
+    from app.services.screening import screen
+
+    try:
+        model_ids = [int(m) for m in args.models]
+        study_id = int(args.against)
+    except ValueError:
+        raise UsageError("models and --against are ids (numbers)") from None
+    profile = screen(_db(), model_ids, study_id, args.condition, actor="cli")
+    print(
+        f"screening {profile['screening_id']}: {len(model_ids)} model(s) on "
+        f"{profile['n_streams']} {profile['condition']} streams of study {study_id}"
+    )
+    ref = profile["reference"]
+    print(f"{'RBF':<6} {ref:>14} " + " ".join(f"{'#' + str(m):>22}" for m in model_ids))
+    for rid, r in profile["rbf"].items():
+        cells = []
+        for m in model_ids:
+            v = r["models"][str(m)]
+            p = v["test"]["p"]
+            cells.append(f"{_fmt(v['mean']):>10} (p {_fmt(p):>8})")
+        print(f"{rid:<6} {_fmt(r['reference']['mean']):>14} " + " ".join(cells) + f"  {r['unit']}")
+    for m in model_ids:
+        print(f"e_imit #{m}: {_fmt(profile['e_imit'][str(m)].get('e_imit_mean'))} rad")
+    if args.json:
+        Path(args.json).write_text(json.dumps(profile, indent=2))
+    return 0
+
+
+def cmd_refine(args: argparse.Namespace) -> int:
+    import json
+
+    from app.services.analyses import AnalysisSettings
+    from app.services.refinement import influential_rbfs, refine
+
+    try:
+        model_id = int(args.model)
+        study_id = int(args.against)
+        from_study = None if args.influential_from is None else int(args.influential_from)
+    except ValueError:
+        raise UsageError("MODEL, --against and --influential-from are ids (numbers)") from None
+    if args.rbf and from_study is not None:
+        raise UsageError("either --rbf or --influential-from, not both")
+    db = _db()
+    rbfs = args.rbf
+    if from_study is not None:
+        rbfs = influential_rbfs(db, from_study, AnalysisSettings())
+    out = refine(db, model_id, study_id, args.method, rbfs, actor="cli", condition=args.condition)
+    print(
+        f"model {out['model_id']}: model {model_id} refined by {out['method']} toward "
+        f"{', '.join(out['target']['rbfs'])} of study {study_id} ({out['parameters']}); "
+        f"screening {out['screening_id']}"
+    )
+    print(f"{'RBF':<6} {'gap before':>11} {'gap after':>11} {'held-out before':>16} {'after':>9}")
+    for rid in out["rbf_gap_before"]:
+        print(
+            f"{rid:<6} {_fmt(out['rbf_gap_before'][rid]):>11} "
+            f"{_fmt(out['rbf_gap_after'][rid]):>11} "
+            f"{_fmt(out['rbf_gap_before_held_out'][rid]):>16} "
+            f"{_fmt(out['rbf_gap_after_held_out'][rid]):>9}  {out['units'][rid]}"
+        )
+    print(
+        f"e_imit {_fmt(out['e_imit_before'])} -> {_fmt(out['e_imit_after'])} rad; "
+        f"{_fmt(out['train_seconds'])} s"
+    )
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    return 0
+
+
+def _fmt(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.4g}"
+
+
 def cmd_create_user(args: argparse.Namespace) -> int:
     import getpass
 
@@ -530,6 +606,40 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--exclude-flag", action="append", help="leave out episodes with this flag")
     sp.add_argument("--json", help="also write the results to this file")
     sp.set_defaults(func=cmd_evaluate_bc)
+
+    sp = sub.add_parser(
+        "screen", help="replay a study's human streams through BC models in the simulator"
+    )
+    sp.add_argument("models", nargs="+", help="model ids")
+    sp.add_argument("--against", required=True, help="the study whose human streams to replay")
+    sp.add_argument(
+        "--condition",
+        help="which episodes' streams (default: wizard_of_oz of an evaluation study, natural "
+        "of an HBF collection study)",
+    )
+    sp.add_argument("--json", help="also write the profile to this file")
+    sp.set_defaults(func=cmd_screen)
+
+    sp = sub.add_parser(
+        "refine", help="refine a BC model toward the Wizard-of-Oz robot's screened RBFs"
+    )
+    sp.add_argument("model", help="model id")
+    # Checked by the service (one line, exit 2), not by argparse's choices (usage + error).
+    sp.add_argument("--method", required=True, help="time_scale or weighting")
+    sp.add_argument("--against", required=True, help="the study whose recorded robot is the target")
+    sp.add_argument(
+        "--rbf", action="append", help="a target RBF (repeatable; default RBF-2, reach velocity)"
+    )
+    sp.add_argument(
+        "--influential-from", help="take the target RBFs an RBF-interpretation study found"
+    )
+    sp.add_argument(
+        "--condition",
+        help="whose streams and robot (default: wizard_of_oz of an evaluation study, natural "
+        "of an HBF collection study)",
+    )
+    sp.add_argument("--json", help="also write the comparison to this file")
+    sp.set_defaults(func=cmd_refine)
 
     sp = sub.add_parser("run-job", help="run a queued background job (started by the server)")
     sp.add_argument("job")

@@ -23,6 +23,7 @@ PARTS = {
     "bc": ["scripts/bench_bc.py"],
     "controller": ["scripts/bench_controller.py"],
     "load": ["scripts/load_test.py", "--seconds", "20"],
+    "screening": ["scripts/bench_screening.py"],
 }
 
 
@@ -47,6 +48,14 @@ def rows_of(name: str, part: dict) -> list[tuple[str, float | None, float | None
                         stage, ""
                     )
                     out.append((f"control loop {run}: {stage}", v["p50"], v["p99"], "ms", target))
+    elif name == "screening":
+        n = f"{part['streams']} streams, {part['steps']} steps"
+        r, w = part["replay_seconds"], part["screen_seconds"]
+        out.append((f"screening one model: replay ({n})", r["p50"], r["p99"], "s", ""))
+        out.append((f"screening one model: whole screen ({n})", w["p50"], w["p99"], "s", "< 5 s"))
+        for method, v in part.get("refine", {}).items():
+            label = f"refinement {method} ({part['refine_epochs']} epochs), whole run"
+            out.append((label, v["seconds"], None, "s", "< 60 s"))
     elif name == "load":
         f = part["figures"]
         out.append(

@@ -11,7 +11,10 @@ async function poll() {
     row.dataset.status = j.status;
     row.querySelector('.status').textContent =
       j.status + (j.queue_position ? ' (#' + j.queue_position + ' in line)' : '');
-    row.querySelector('.progress').textContent = (j.progress.epoch || 0) + ' / ' + j.params.epochs;
+    // A screening job has no epochs: its row says what it does instead of "0 / undefined".
+    row.querySelector('.progress').textContent = j.params.epochs === undefined
+      ? (j.status === 'running' ? 'replaying the streams…' : '—')
+      : (j.progress.epoch || 0) + ' / ' + j.params.epochs;
     if (!['queued', 'running'].includes(j.status)) location.reload();
   }
   if (active) setTimeout(poll, 500);

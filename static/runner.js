@@ -17,7 +17,8 @@ function showError(e) { const p = document.getElementById('error'); p.hidden = !
 function render(v) {
   view = v;
   document.getElementById('status').textContent = v.status;
-  document.getElementById('progress').textContent = `${v.progress.done} / ${v.progress.total}`;
+  // A skipped trial is finished but not done (it has no recording): counted apart.
+  document.getElementById('progress').textContent = `${v.progress.completed} done, ${v.progress.skipped} skipped of ${v.progress.total} trials`;
   document.getElementById('step-kind').textContent = v.step.kind;
   document.getElementById('step-message').textContent = v.message;
   const t = v.step.trial;
@@ -29,12 +30,16 @@ function render(v) {
     pause: !['paused', 'done', 'ended'].includes(k), resume: k === 'paused', redo: !!v.redo_target,
     skip: !!t && !['paused', 'ended'].includes(k), end_early: !['ended'].includes(k) && v.status !== 'completed'};
   for (const b of document.querySelectorAll('[data-act]')) b.hidden = !show[b.dataset.act];
+  const consentText = document.getElementById('consent-text');
+  if (consentText) consentText.hidden = k !== 'consent';
   const tbody = document.querySelector('#plan tbody');
   tbody.innerHTML = '';
+  const esc = (x) => String(x).replace(/[&<>"]/g, (c) => ({'&': '&amp;', '<': '&lt;', '>': '&gt;', '"': '&quot;'})[c]);
   for (const s of v.plan.sections) for (const tr of s.trials) {
     const cur = t && t.section_position === tr.section_position && t.trial_position === tr.trial_position;
-    const st = (v.progress.sections.find((x) => x.position === s.position) || {}).status || '';
-    tbody.insertAdjacentHTML('beforeend', `<tr class="${cur ? 'current' : ''}"><td>${s.position}</td><td>${s.condition}</td><td>${tr.trial_position}</td><td>${st}</td></tr>`);
+    const row = v.progress.trials.find((x) => x.section_position === tr.section_position && x.trial_position === tr.trial_position) || {};
+    const st = row.status === 'skipped' ? `skipped${row.reason && row.reason !== 'skipped' ? ': ' + esc(row.reason) : ''}` : (row.status || '');
+    tbody.insertAdjacentHTML('beforeend', `<tr class="${cur ? 'current' : ''} ${row.status || ''}" data-trial="${s.position}-${tr.trial_position}"><td>${s.position}</td><td>${esc(s.condition)}</td><td>${tr.trial_position}</td><td>${st}</td></tr>`);
   }
 }
 

@@ -6,7 +6,7 @@
 // words when its link was revoked (the experimenter paired again or unpaired).
 const token = document.body.dataset.token;
 const $ = (id) => document.getElementById(id);
-const SCREENS = ['locked', 'instruction', 'form', 'questionnaire', 'saved', 'finished', 'unpaired'];
+const SCREENS = ['locked', 'consent', 'instruction', 'form', 'questionnaire', 'saved', 'finished', 'unpaired'];
 const POLL_MS = 700;
 const UNPAIRED_POLL_MS = 5000;
 let screen = 'locked';
@@ -27,6 +27,12 @@ function offline(down) {
 function openForm(s, change, value) {
   current = {episode_id: s.episode_id, item: s.item, change};
   if (s.question) $('question').textContent = s.question;
+  // The study's own anchors (the page is rendered with the default ones).
+  const anchors = s.anchors || {};
+  for (const b of document.querySelectorAll('.choice')) {
+    const label = anchors[b.dataset.value];
+    if (label) b.querySelector('.label').textContent = label;
+  }
   for (const b of document.querySelectorAll('.choice')) {
     b.disabled = false; b.setAttribute('aria-checked', String(change && Number(b.dataset.value) === value));
   }
@@ -74,6 +80,7 @@ async function poll() {
   }
   current = null; answered = null;
   if (s.finished) { show('finished'); return; }
+  if (s.consent) { $('consent-text').textContent = s.consent; show('consent'); return; }
   if (s.instruction) { $('instruction-text').textContent = s.instruction; show('instruction'); return; }
   if (screen !== 'locked') { show('locked'); }
 }

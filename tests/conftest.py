@@ -215,6 +215,18 @@ def imported_db(imported_sqlite_template, tmp_path):
     d.dispose()
 
 
+@pytest.fixture(scope="module")
+def module_imported_db(imported_sqlite_template, tmp_path_factory):
+    """One copy of the imported published data per test module, for modules whose tests share
+    a server (starting one costs seconds): its tests must not depend on each other's rows."""
+    d = _copy_of(
+        imported_sqlite_template,
+        f"sqlite:///{tmp_path_factory.mktemp('module-db') / 'published.db'}",
+    )
+    yield d
+    d.dispose()
+
+
 TEST_PASSWORD = "correct horse battery"
 
 
@@ -418,3 +430,11 @@ def pytest_runtest_makereport(item, call):
                 "\n\n".join(f"--- {p} (last lines) ---\n{test_logs.tail(p)}" for p in logs),
             )
         )
+
+
+def pytest_collection_modifyitems(config, items):
+    """A test that takes a Chromium fixture is a browser test, marked or not: `make test`
+    leaves browser tests to `make test-rest` (both run in CI), so none may slip in unmarked."""
+    for item in items:
+        if {"page", "browser"} & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.browser)

@@ -56,6 +56,13 @@ STUDY_SCOPED: dict[tuple[str, str], str] = {
     ("POST", "/api/studies/{study_id}/members"): "owner",
     ("DELETE", "/api/studies/{study_id}/members/{user_id}"): "owner",
     ("POST", "/api/studies/{study_id}/participants"): "experimenter",
+    # The design: read by who reads the study, cloned by them into a study of their own;
+    # edited (until the first session), archived and unarchived by its owner.
+    ("GET", "/api/studies/{study_id}/design"): "viewer",
+    ("PATCH", "/api/studies/{study_id}"): "owner",
+    ("POST", "/api/studies/{study_id}/clone"): "viewer",
+    ("POST", "/api/studies/{study_id}/archive"): "owner",
+    ("DELETE", "/api/studies/{study_id}/archive"): "owner",
     ("GET", "/api/episodes/{episode_id}"): "viewer",
     ("GET", "/api/episodes/{episode_id}/segmentation"): "viewer",
     ("POST", "/api/episodes/{episode_id}/exclude"): "experimenter",
@@ -78,11 +85,19 @@ STUDY_SCOPED: dict[tuple[str, str], str] = {
     ("POST", "/api/bc/jobs/{job_id}/cancel"): "train",
     ("POST", "/api/bc/jobs/{job_id}/retry"): "train",
     ("PATCH", "/api/bc/models/{model_id}"): "train",  # name, note, archive: as its job's
+    # Screening reads the study's streams and writes nothing into it: as training.
+    ("POST", "/api/bc/screenings"): "train",
     # pages
     ("GET", "/studies/{study_id}"): "viewer",
     ("GET", "/studies/{study_id}/results"): "viewer",
     ("POST", "/studies/{study_id}/participants"): "experimenter",
+    ("GET", "/studies/{study_id}/edit"): "owner",
+    ("POST", "/studies/{study_id}/edit"): "owner",
+    ("POST", "/studies/{study_id}/clone"): "viewer",
+    ("POST", "/studies/{study_id}/archive"): "owner",
+    ("POST", "/studies/{study_id}/unarchive"): "owner",
     ("GET", "/sessions/{session_id}"): "viewer",
+    ("GET", "/sessions/{session_id}/timeline"): "viewer",  # the session page's timeline
     ("GET", "/episodes/{episode_id}"): "viewer",
 }
 
@@ -95,6 +110,7 @@ FILTERED_LISTS = {
     ("GET", "/"),
     ("GET", "/bc"),
     ("GET", "/studies/new"),  # lists the BC models a new study may use
+    ("GET", "/running"),  # the sessions not finished, in the studies one may read
 }
 
 # Not scoped to one study, each with its reason.
@@ -114,6 +130,14 @@ NOT_STUDY_SCOPED = {
     ("POST", "/api/tablet/{token}/answers"): "the tablet's token, scoped to one session",
     ("GET", "/openapi.json"): "the API's schema: no study data",
     ("GET", "/docs"): "the API's docs page: no study data",
+    ("GET", "/import"): "the import form: no study data",
+    ("POST", "/import"): "the import form: as POST /api/import (and the csv export's import)",
+    ("POST", "/bc/screen"): "the Screen form: as POST /api/bc/screenings (the same checks)",
+    ("GET", "/api/bc/screenings/{screening_id}"): (
+        "a policy profile: read by who may read the study whose streams it replayed "
+        "(tests/test_screening.py)"
+    ),
+    ("GET", "/bc/screenings/{screening_id}"): "a policy profile page: as its JSON twin",
 }
 # Whole modules about accounts, not studies (login, logout, password, users, login sessions).
 NOT_STUDY_SCOPED_MODULES = {"app.web.account", "app.web.admin"}
@@ -301,6 +325,7 @@ def _body(method: str, path: str, t: Target) -> dict[str, Any]:
             "json": {"username": "temp", "role": "viewer"}
         },
         ("POST", "/api/studies/{study_id}/participants"): lambda: {"json": {}},
+        ("PATCH", "/api/studies/{study_id}"): lambda: {"json": {"name": f"renamed {n}"}},
         ("POST", "/api/episodes/{episode_id}/exclude"): lambda: {"json": {"reason": "noise"}},
         ("POST", "/api/participants/{participant_id}/exclude"): lambda: {
             "json": {"reason": "withdrew"}
@@ -317,6 +342,10 @@ def _body(method: str, path: str, t: Target) -> dict[str, Any]:
         ("PATCH", "/api/bc/models/{model_id}"): lambda: {"json": {"note": f"checked {n}"}},
         ("POST", "/api/bc/jobs"): lambda: {
             "json": {"study_id": t.study_id, "datasets": ["natural"], "seeds": [0], "epochs": 1}
+        },
+        # The model's file is missing: refused (422) before any screening job is queued.
+        ("POST", "/api/bc/screenings"): lambda: {
+            "json": {"model_ids": [t.model_id], "study_id": t.study_id}
         },
     }
     return bodies.get((method, path), dict)()
@@ -436,6 +465,44 @@ def test_admins_see_every_study_even_without_members(world):
     assert orphan_id not in {s["id"] for s in world.clients[OWNER].get("/api/studies").json()}
     assert world.clients[OWNER].get(f"/api/studies/{orphan_id}").status_code == 403
     assert world.clients[ADMIN].get(f"/api/studies/{orphan_id}/overview").status_code == 200
+
+
+ADMIN_PAGES = (
+    ("GET", "/admin/users"),
+    ("POST", "/admin/users"),
+    ("POST", "/admin/users/{user_id}/role"),
+    ("POST", "/admin/users/{user_id}/disable"),
+    ("POST", "/admin/users/{user_id}/enable"),
+    ("POST", "/admin/users/{user_id}/end-sessions"),
+    ("GET", "/admin/audit"),
+)
+
+
+def test_admin_pages_refuse_everyone_but_admins_in_words(world):
+    present = {(m, p) for m, p, _ in _routes(world.app)}
+    assert set(ADMIN_PAGES) <= present
+    html = {"accept": "text/html"}
+    uid = world.mine.user_id
+    for role in (OWNER, MEMBER, VIEWER, STRANGER):
+        for method, path in ADMIN_PAGES:
+            r = world.clients[role].request(
+                method, path.format(user_id=uid), headers=html, follow_redirects=False
+            )
+            assert r.status_code == 403, (role, method, path, r.status_code)
+            assert "You may not do that here." in r.text and "admin role required" in r.text
+            assert 'id="back"' in r.text
+    r = world.clients["anonymous"].get("/admin/users", follow_redirects=False)
+    assert r.status_code == 303 and r.headers["location"].startswith("/login")
+    for path in ("/admin/users", "/admin/audit"):
+        assert world.clients[ADMIN].get(path, headers=html).status_code == 200, path
+
+
+def test_the_running_board_lists_only_readable_sessions(world):
+    row = f'data-session="{world.mine.session_id}"'
+    for role in (OWNER, MEMBER, VIEWER, STRANGER, ADMIN):
+        page = world.clients[role].get("/running", headers={"accept": "text/html"})
+        assert page.status_code == 200, role
+        assert (row in page.text) is (role != STRANGER), role
 
 
 def test_missing_things_are_404_not_403(world):

@@ -14,7 +14,9 @@ ALLOWED = {
     "storage": {"domain"},
     "bc": {"domain", "storage"},
     "controller": {"domain", "storage", "bc"},
-    "services": {"domain", "storage", "bc"},
+    # Screening (app.services.screening) replays recorded streams through the controller's own
+    # loop, clamps and simulated robot: a copy in services would drift from what runs live.
+    "services": {"domain", "storage", "bc", "controller"},
     "web": {"domain", "storage", "bc", "services"},
 }
 
@@ -59,3 +61,16 @@ def test_no_package_cycle():
 
     cycles = [p for p in graph if p in ALLOWED and reaches(p, p, {p})]
     assert cycles == [], {p: graph[p] for p in cycles}
+
+
+def test_the_web_app_starts_without_torch():
+    """torch costs seconds to import; every `serve` (and every test server) paid it although
+    the server needs it only to train, load or score a model (then imported where used)."""
+    import subprocess
+    import sys
+
+    code = "import sys, app.main; print('torch' in sys.modules)"
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    )
+    assert out.stdout.strip() == "False", out.stderr

@@ -39,11 +39,14 @@ sync_api = pytest.importorskip("playwright.sync_api")
 expect = sync_api.expect
 
 
-@pytest.fixture
-def stack(imported_db, tmp_path) -> Iterator[str]:
-    """Controller and server on the imported published data, with an experimenter account."""
+@pytest.fixture(scope="module")
+def stack(module_imported_db, tmp_path_factory) -> Iterator[str]:
+    """Controller and server on the imported published data, with an experimenter account;
+    one of each for the module (a start costs seconds), the tests read only their own rows."""
     from app.web.auth import create_user
 
+    imported_db = module_imported_db
+    tmp_path = tmp_path_factory.mktemp("e2e")
     create_user(imported_db, USERNAME, TEST_PASSWORD, "experimenter", actor="test")
     # Both processes log to var/test-logs/ (tests/harness/logs.py): a failure's report ends
     # with their tails, and CI keeps the files.
@@ -54,7 +57,7 @@ def stack(imported_db, tmp_path) -> Iterator[str]:
         yield base
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def browser():
     if not CHROMIUM.exists():
         pytest.skip(f"Chromium not installed at {CHROMIUM} (set APP_TEST_CHROMIUM)")
@@ -109,7 +112,8 @@ def _at_step(page, kind: str) -> None:
     _estop_reachable(page)
 
 
-def test_a_whole_rbf_session_in_the_browser(stack, browser, imported_db):
+def test_a_whole_rbf_session_in_the_browser(stack, browser, module_imported_db):
+    imported_db = module_imported_db
     base = stack
     errors: list[str] = []
 
@@ -225,7 +229,9 @@ def test_a_whole_rbf_session_in_the_browser(stack, browser, imported_db):
 
         # The runner moves on by itself once the rating is stored (the plan has 12 trials).
         _at_step(page, "instructions")
-        expect(page.locator("#progress")).to_have_text(re.compile(rf"^{i + 1} / \d+$"))
+        expect(page.locator("#progress")).to_have_text(
+            re.compile(rf"^{i + 1} done, 0 skipped of \d+ trials$")
+        )
 
     # The double tap sent one request; resending it (a retry after a lost reply) stores nothing.
     assert len([b for b in posted if b["episode_id"] == rated[1]]) == 1, posted
@@ -284,7 +290,8 @@ def test_a_whole_rbf_session_in_the_browser(stack, browser, imported_db):
 
 
 @pytest.mark.browser
-def test_questionnaire_on_the_tablet(stack, browser, imported_db):
+def test_questionnaire_on_the_tablet(stack, browser, module_imported_db):
+    imported_db = module_imported_db
     """The end-of-session Godspeed block, one item per screen, each stored once with its scale."""
     import httpx
     from sqlalchemy import select

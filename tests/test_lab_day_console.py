@@ -18,7 +18,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from sqlalchemy import func, select
+from sqlalchemy import select
 
 from app.storage.models import BCModel, Job, Study
 from tests.conftest import (
@@ -40,26 +40,37 @@ browser_test = pytest.mark.browser
 # -- fixtures -----------------------------------------------------------------------------------
 
 
-@pytest.fixture
-def stack(imported_db, tmp_path) -> Iterator[str]:
+# One server, controller and browser per module (each start costs seconds); the tests share
+# the database and so never count rows they did not make themselves.
+@pytest.fixture(scope="module")
+def stack(module_imported_db, tmp_path_factory) -> Iterator[str]:
     from app.web.auth import create_user
 
-    create_user(imported_db, USERNAME, TEST_PASSWORD, "experimenter", actor="test")
+    db = module_imported_db
+    create_user(db, USERNAME, TEST_PASSWORD, "experimenter", actor="test")
     with (
-        start_controller(imported_db.url) as ctl,
-        start_server(imported_db.url, ctl, tmp_path / "var") as base,
+        start_controller(db.url) as ctl,
+        start_server(db.url, ctl, tmp_path_factory.mktemp("console") / "var") as base,
     ):
         yield base
 
 
-@pytest.fixture
-def page(stack):
+@pytest.fixture(scope="module")
+def browser(stack):
     sync_api = pytest.importorskip("playwright.sync_api")
     if not CHROMIUM.exists():
         pytest.skip(f"Chromium not installed at {CHROMIUM} (set APP_TEST_CHROMIUM)")
     with sync_api.sync_playwright() as p:
         b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
-        ctx = b.new_context(viewport=DESKTOP)
+        yield b
+        b.close()
+
+
+@pytest.fixture
+def page(stack, browser):
+    sync_api = pytest.importorskip("playwright.sync_api")
+    ctx = browser.new_context(viewport=DESKTOP)
+    try:
         pg = ctx.new_page()
         pg.script_errors = []  # type: ignore[attr-defined]
         pg.on("pageerror", lambda e: pg.script_errors.append(str(e)))  # type: ignore[attr-defined]
@@ -70,7 +81,8 @@ def page(stack):
         sync_api.expect(pg).to_have_url(stack + "/")
         yield pg
         assert pg.script_errors == []  # type: ignore[attr-defined]
-        b.close()
+    finally:
+        ctx.close()
 
 
 def _expect():
@@ -208,7 +220,7 @@ def test_form_errors_next_to_their_field_with_the_values_kept(stack, page):
     expect = _expect()
     page.goto(stack + "/studies/new")
     page.get_by_label("Name").fill("Seed check")
-    page.get_by_label("Template").select_option("evaluation")
+    page.get_by_label("Template").select_option("rbf_interpretation")
     page.get_by_label("Counterbalancing").select_option("latin")
     page.get_by_label("Master seed").fill("-3")
     # An old browser (or one told not to check) sends what was typed: the server checks too.
@@ -222,7 +234,7 @@ def test_form_errors_next_to_their_field_with_the_values_kept(stack, page):
     label = page.locator("label", has=page.locator("input[name=master_seed]"))
     expect(label.locator(".field-error")).to_have_count(1)
     expect(page.get_by_label("Name")).to_have_value("Seed check")
-    expect(page.get_by_label("Template")).to_have_value("evaluation")
+    expect(page.get_by_label("Template")).to_have_value("rbf_interpretation")
     expect(page.get_by_label("Counterbalancing")).to_have_value("latin")
     expect(page.get_by_label("Master seed")).to_have_value("-3")
     assert "greater_than" not in page.content()
@@ -256,7 +268,8 @@ def _hbf(db) -> int:
 
 
 @browser_test
-def test_a_double_click_on_train_makes_one_job(stack, page, imported_db):
+def test_a_double_click_on_train_makes_one_job(stack, page, module_imported_db):
+    imported_db = module_imported_db
     expect = _expect()
     page.goto(stack + "/bc")
     form = page.locator("#train")
@@ -267,9 +280,16 @@ def test_a_double_click_on_train_makes_one_job(stack, page, imported_db):
     with page.expect_navigation():
         form.get_by_role("button", name="Train (background job)").dblclick()
     expect(page.locator("#jobs tbody tr")).to_have_count(1)
-    with imported_db.read() as s:
-        jobs = list(s.scalars(select(Job)))
-    assert len(jobs) == 1 and jobs[0].params["client_request_id"] == request_id
+
+    def jobs_of_this_form() -> list[Job]:
+        with imported_db.read() as s:
+            return [
+                j for j in s.scalars(select(Job))
+                if (j.params or {}).get("client_request_id") == request_id
+            ]  # fmt: skip
+
+    jobs = jobs_of_this_form()
+    assert len(jobs) == 1
     # The same form posted again (a resend after a lost reply) answers with that job.
     again = page.request.post(
         stack + "/api/bc/jobs",
@@ -283,14 +303,14 @@ def test_a_double_click_on_train_makes_one_job(stack, page, imported_db):
         headers={"X-CSRF-Token": _cookie(page, "csrf_token")},
     )
     assert again.ok and again.json()["id"] == jobs[0].id
-    with imported_db.read() as s:
-        assert s.scalar(select(func.count(Job.id))) == 1
+    assert [j.id for j in jobs_of_this_form()] == [jobs[0].id]
     # The new render has a new key: the next Train is a new job.
     assert page.locator("#train").get_attribute("data-request-id") != request_id
 
 
 @browser_test
-def test_models_are_renamed_noted_and_archived(stack, page, imported_db):
+def test_models_are_renamed_noted_and_archived(stack, page, module_imported_db):
+    imported_db = module_imported_db
     from app.services.job_queue import OWNER_KEY
 
     expect = _expect()

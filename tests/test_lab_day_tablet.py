@@ -258,6 +258,7 @@ def _locked() -> dict:
         "answer": None,
         "instruction": None,
         "finished": False,
+        "consent": None,
     }
 
 
@@ -274,7 +275,8 @@ PHONE = {"viewport": {"width": 390, "height": 844}, "is_mobile": True, "has_touc
 STEP_TIMEOUT_MS = 30_000
 
 
-@pytest.fixture
+# One browser, and one server and controller, per module (each start costs seconds).
+@pytest.fixture(scope="module")
 def browser():
     from tests.conftest import CHROMIUM, CHROMIUM_ARGS
 
@@ -288,15 +290,16 @@ def browser():
         b.close()
 
 
-@pytest.fixture
-def stack(imported_db, tmp_path) -> Iterator[str]:
+@pytest.fixture(scope="module")
+def stack(module_imported_db, tmp_path_factory) -> Iterator[str]:
     from tests.conftest import start_controller, start_server
     from tests.harness.members import user_id
 
-    user_id(imported_db, USERNAME)
+    db = module_imported_db
+    user_id(db, USERNAME)
     with (
-        start_controller(imported_db.url) as ctl,
-        start_server(imported_db.url, ctl, tmp_path / "var") as base,
+        start_controller(db.url) as ctl,
+        start_server(db.url, ctl, tmp_path_factory.mktemp("tablet") / "var") as base,
     ):
         yield base
 
@@ -393,7 +396,8 @@ def test_browser_pairing_link_after_reload_indicator_and_unpaired_tablet(stack, 
 
 
 @pytest.mark.browser
-def test_browser_change_of_answer_then_thank_you_screen(stack, browser, imported_db):
+def test_browser_change_of_answer_then_thank_you_screen(stack, browser, module_imported_db):
+    imported_db = module_imported_db
     base = stack
     with _api(base) as c:
         _, sid = _new_session(c, "rbf_interpretation")

@@ -72,7 +72,12 @@ def recorded(imported_sqlite_template, tmp_path_factory) -> Recorded:
     exp = TestClient(create_app(settings, db))
     login(exp, db, username="exp-a")
     tab = TestClient(create_app(settings, db))
-    cfg = {"master_seed": 3, "steps": STEPS, "questionnaires": ["godspeed_likeability"]}
+    cfg = {
+        "master_seed": 3,
+        "steps": STEPS,
+        "step_period": 0.02,
+        "questionnaires": ["godspeed_likeability"],
+    }
     s1 = exp.post(
         "/api/studies", json={"name": "rbf one", "kind": "rbf_interpretation", "config": cfg}
     )

@@ -35,7 +35,12 @@ def _wait_controller_idle(client, timeout=20):
 def _new_session(client, kind, **config):
     r = client.post(
         "/api/studies",
-        json={"name": f"bot {kind}", "kind": kind, "config": {"master_seed": 7, **config}},
+        # Study names are unique: one study per call.
+        json={
+            "name": f"bot {kind} {uuid.uuid4().hex[:8]}",
+            "kind": kind,
+            "config": {"master_seed": 7, **config},
+        },
     )
     assert r.status_code == 201, r.text
     study = r.json()["id"]
@@ -44,6 +49,11 @@ def _new_session(client, kind, **config):
     )
     assert p.status_code == 201
     return study, p.json()["session_id"]
+
+
+# The bots test the session's flow through the real pages, not the robot's pace: their studies
+# record at 50 Hz instead of 20 Hz (same 60 steps), which cuts each episode from 3 s to 1.2 s.
+FAST = {"step_period": 0.02}
 
 
 def _walk(client, tablet, sid, max_trials=None, tap_twice=False):
@@ -90,7 +100,7 @@ def test_bot_walks_an_rbf_session_and_the_results_show_it(imported_db, client_fo
     tablet = client_for(imported_db, role=None)
     with start_controller(imported_db.url) as ctl:
         exp.app.state.settings.controller_url = ctl
-        study, sid = _new_session(exp, "rbf_interpretation")
+        study, sid = _new_session(exp, "rbf_interpretation", **FAST)
         done = _walk(exp, tablet, sid, tap_twice=True)
     assert done == 12  # six RBFs, a normal and a diversion run each
     with imported_db.read() as s:
@@ -115,7 +125,7 @@ def test_bots_walk_hbf_and_evaluation_sessions_to_the_end(imported_db, client_fo
     tablet = client_for(imported_db, role=None)
     with start_controller(imported_db.url) as ctl:
         exp.app.state.settings.controller_url = ctl
-        _, sid = _new_session(exp, "hbf_collection")
+        _, sid = _new_session(exp, "hbf_collection", **FAST)
         assert _walk(exp, tablet, sid) == 5  # natural + one guided trial per candidate HBF
         assert (
             exp.post(f"/api/sessions/{sid}/actions", json={"kind": "finish"}).json()["status"]
@@ -133,7 +143,9 @@ def test_bots_walk_hbf_and_evaluation_sessions_to_the_end(imported_db, client_fo
         ids = bc_jobs.train_and_store(
             imported_db, 1, ["natural", "guided"], [0], epochs=1, out_dir=tmp_path
         )
-        study, sid3 = _new_session(exp, "evaluation", models={"natural": ids[0], "guided": ids[1]})
+        study, sid3 = _new_session(
+            exp, "evaluation", models={"natural": ids[0], "guided": ids[1]}, **FAST
+        )
         assert _walk(exp, tablet, sid3) == 3
         done = exp.post(f"/api/sessions/{sid3}/actions", json={"kind": "finish"}).json()
         assert done["status"] == "completed" and done["progress"]["done"] == 3

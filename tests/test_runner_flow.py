@@ -4,6 +4,8 @@ over random action sequences, on a real SQLite file)."""
 
 from __future__ import annotations
 
+import uuid
+
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -62,7 +64,8 @@ def _action(kind: str, facts: flow.SessionFacts, plan: flow.SessionPlan) -> flow
 @given(kinds=st.lists(st.sampled_from(KINDS), min_size=3, max_size=14))
 def test_the_runner_stores_what_the_domain_predicts(db, kinds):
     cfg = StudyConfig(questionnaires=["godspeed_likeability"], master_seed=2)
-    sid = runner.create_study(db, "flow", "evaluation", cfg, "test")
+    # Hypothesis reuses the database across examples, and study names are unique.
+    sid = runner.create_study(db, f"flow {uuid.uuid4().hex[:8]}", "evaluation", cfg, "test")
     session_id = runner.add_participant(db, sid, None, "test")["session_id"]
     runner.act(db, session_id, flow.Action("consent", consent_version="v1"), "test")
     for kind in kinds:

@@ -7,7 +7,10 @@
   the controller's forward kinematics.
 * ``bc:MODEL_ID``: the behavioural-cloning policy's μ for the state built from the last w poses.
   Until w poses have arrived the puppet holds the rest pose: a state padded with copies of the
-  first pose is a state the person never showed, and the robot should not act on it.
+  first pose is a state the person never showed, and the robot should not act on it. A model
+  whose metadata asks for a run-time reach time-scale (a refined model, app.bc.refine) has its
+  μ played back through :class:`app.bc.refine.ReachTimeScale` here, so a live run and a
+  screening (the same loop) execute the same commands.
 
 A mode returns None when it cannot produce a command this step (no pose for a pose-driven mode,
 no performer for a performer-driven one); the loop then holds the puppet where it is, so a mode
@@ -103,11 +106,19 @@ class PolicyMode(Mode):
         self.policy = policy
         self.rest = kin.HOME_POSE.copy() if rest is None else np.asarray(rest, float)
         self.window = policy.state_window()
+        # Here, not at the top: app.bc imports torch, which a controller without a BC mode
+        # never needs (a PolicyMode exists only once a model, and so torch, is loaded).
+        from app.bc.refine import ReachTimeScale, reach_time_scale
+
+        scale = reach_time_scale(getattr(policy, "metadata", None))
+        self.time_scale: Any = None if scale is None else ReachTimeScale(scale, self.rest)
         self.reset()
 
     def reset(self) -> None:
         self.window.reset()
         self.poses = 0
+        if self.time_scale is not None:
+            self.time_scale.reset()
 
     def command(
         self,
@@ -121,10 +132,14 @@ class PolicyMode(Mode):
         self.poses += 1
         if state is None or self.poses < self.window.window:
             return self.rest.copy()
-        return np.asarray(self.policy.act(state), dtype=np.float64)
+        mu = np.asarray(self.policy.act(state), dtype=np.float64)
+        return mu if self.time_scale is None else self.time_scale.step(mu)
 
     def info(self) -> dict[str, Any]:
-        return {"mode": self.name, "window": self.window.window, "poses": self.poses}
+        out: dict[str, Any] = {"mode": self.name, "window": self.window.window, "poses": self.poses}
+        if self.time_scale is not None:
+            out["reach_time_scale"] = self.time_scale.scale
+        return out
 
 
 def validate_mode(spec: str) -> str:

@@ -339,9 +339,14 @@ def _evaluation_sections(
     sections = []
     for pos, cond in enumerate(conditions, start=1):
         exp = f"Section {pos} of {len(conditions)}: {what[cond]}. " + _BLIND.format(what="policy")
-        trial = _trial(pos, 1, cond, None, exp, f"{_GREET} {_RATE}")
+        n = config.evaluation_trials
+        trials = tuple(
+            _trial(pos, i, cond, None, exp if n == 1 else f"{exp} Trial {i} of {n}.",
+                   f"{_GREET} {_RATE}")
+            for i in range(1, n + 1)
+        )  # fmt: skip
         brk = break_seconds > 0 and pos < len(conditions)
-        sections.append(PlannedSection(pos, cond, None, (trial,), break_after=brk))
+        sections.append(PlannedSection(pos, cond, None, trials, break_after=brk))
     return sections
 
 

@@ -24,6 +24,16 @@ CONDITIONS_BY_KIND: dict[str, tuple[str, ...]] = {
     "evaluation": ("wizard_of_oz", "natural_bc", "guided_bc"),
 }
 
+# What the tablet asks after a rated trial, unless the study says otherwise (the fist bump's
+# wording, as every study before revision 0011 asked it).
+DEFAULT_RATING_QUESTION = "How well did the robot perform the fist bump?"
+# One label per point of the 1..5 Likert scale the ratings are stored on.
+RATING_SCALE = (1, 5)
+DEFAULT_RATING_ANCHORS = ("very poor", "poor", "fair", "good", "excellent")
+# Consent recorded under a study without its own consent text: the lab's paper form, as before
+# the text was part of the design.
+PAPER_CONSENT_VERSION = "v1"
+
 
 class StudyConfig(BaseModel):
     """What a study fixes before its first session. Stored as JSON on the study row."""
@@ -50,6 +60,54 @@ class StudyConfig(BaseModel):
     natural_trials: int = Field(1, ge=1, le=20, description="natural trials per participant")
     # End-of-session questionnaire blocks on the tablet (app.domain.questionnaires.BLOCKS).
     questionnaires: list[str] = Field(default_factory=list)
+    evaluation_trials: int = Field(
+        1, ge=1, le=20, description="trials per evaluation section (each rated)"
+    )
+    # What the participant is shown: the consent text the experimenter reads out and records
+    # consent to (empty: the lab's paper form), the rating question and its scale's anchors.
+    consent_text: str = Field("", max_length=10000)
+    rating_question: str = Field(DEFAULT_RATING_QUESTION, min_length=1, max_length=300)
+    rating_anchors: list[str] = Field(default_factory=lambda: list(DEFAULT_RATING_ANCHORS))
+
+    @field_validator("consent_text")
+    @classmethod
+    def _consent(cls, v: str) -> str:
+        # A browser's textarea sends CRLF: the same text must give the same version.
+        return v.replace("\r\n", "\n").replace("\r", "\n").strip()
+
+    @field_validator("rating_question")
+    @classmethod
+    def _question(cls, v: str) -> str:
+        if not v.strip():
+            raise ValueError("the rating question is empty")
+        return v.strip()
+
+    @field_validator("rating_anchors")
+    @classmethod
+    def _anchors(cls, v: list[str]) -> list[str]:
+        lo, hi = RATING_SCALE
+        if len(v) != hi - lo + 1:
+            raise ValueError(
+                f"give one label per point of the {lo}..{hi} scale: {hi - lo + 1}, not {len(v)}"
+            )
+        out = [a.strip() for a in v]
+        for point, a in enumerate(out, start=lo):
+            if not a:
+                raise ValueError(f"the label of point {point} is empty")
+            if len(a) > 40:
+                raise ValueError(f"the label of point {point} is longer than 40 characters")
+        return out
+
+    def anchors_by_value(self) -> dict[int, str]:
+        return dict(enumerate(self.rating_anchors, start=RATING_SCALE[0]))
+
+    def consent_version(self) -> str:
+        """The version of the consent text a session records consent to: a changed text is a
+        new version (its digest), no text the paper form's version."""
+        text = self.consent_text.strip()
+        if not text:
+            return PAPER_CONSENT_VERSION
+        return "text-" + hashlib.sha256(text.encode()).hexdigest()[:12]
 
     @field_validator("questionnaires")
     @classmethod

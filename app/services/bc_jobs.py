@@ -22,7 +22,6 @@ from typing import TYPE_CHECKING, Any, cast
 import numpy as np
 from sqlalchemy import select
 
-from app.bc import evaluate, store
 from app.config import get_settings
 from app.domain.tasks import get_task
 from app.services import job_queue
@@ -140,8 +139,18 @@ def models_dir(data_dir: Path | str | None = None) -> Path:
     return d
 
 
-_sha256 = store.file_sha256
-model_path = store.model_path
+# app.bc pulls in torch (seconds to import); the web server imports this module for every
+# request path but needs torch only when a model is trained, loaded or scored.
+def _sha256(path: Path) -> str:
+    from app.bc import store
+
+    return store.file_sha256(path)
+
+
+def model_path(row: BCModel) -> Path:
+    from app.bc import store
+
+    return store.model_path(row)
 
 
 def train_and_store(
@@ -238,6 +247,8 @@ def _train_pairs(
 
 
 def load_model(db: Database, model_id: int) -> LoadedPolicy:
+    from app.bc import store
+
     try:
         return store.load_model(db, model_id)
     except store.ModelError as e:
@@ -265,12 +276,23 @@ def _participant(episode: LoadedEpisode) -> str:
     return episode.label
 
 
-summarise = evaluate.summarise
+def summarise(per: dict[Any, float]) -> dict[str, Any]:
+    from app.bc import evaluate
+
+    return evaluate.summarise(per)
 
 
 def imitation_error_table(policy: Any, episodes: Sequence[LoadedEpisode]) -> dict[Any, float]:
-    """Mean e_imit per participant, e_imit = (1/T) Σ_t ‖π(s_t) − a_t‖ on their WoZ runs."""
-    return evaluate.evaluate_policies([policy], episodes, participant=_participant).per_model[0]
+    """Mean e_imit per participant, e_imit = (1/T) Σ_t ‖π(s_t) − a_t‖ on their WoZ runs.
+
+    π is what the robot executes: a model refined with a run-time reach time-scale
+    (app.bc.refine) is scored on the commands it sends, not on its μ alone."""
+    from app.bc import evaluate
+    from app.bc.refine import executed
+
+    return evaluate.evaluate_policies(
+        [executed(policy)], episodes, participant=_participant
+    ).per_model[0]
 
 
 def compare(
@@ -278,6 +300,8 @@ def compare(
     per_b: dict[Any, float],
     labels: tuple[str, str] = ("natural", "guided"),
 ) -> dict[str, Any]:
+    from app.bc import evaluate
+
     return evaluate.compare_errors(per_a, per_b, labels).test.to_dict()
 
 
@@ -288,7 +312,10 @@ def evaluate_models(
     out: dict[str, Any] = {"models": {}, "n_test_episodes": len(episodes)}
     if not model_ids:
         return out
-    policies = [load_model(db, mid) for mid in model_ids]
+    from app.bc import evaluate
+    from app.bc.refine import executed
+
+    policies = [executed(load_model(db, mid)) for mid in model_ids]
     labels = (f"model {model_ids[0]}", f"model {model_ids[-1]}")
     try:
         ev = evaluate.evaluate_policies(
@@ -317,6 +344,7 @@ def reproduce_hook(
             db, study_ids["hbf_collection"], DATASETS, seeds, epochs, out_dir=out_dir
         )
         train_seconds = time.perf_counter() - t0
+        from app.bc import evaluate
         from app.bc.policy import load_policy
 
         episodes = wizard_of_oz_episodes(db, study_id=study_ids["evaluation"])
@@ -436,8 +464,41 @@ def run_job(
     marked the job dead meanwhile (no heartbeat reached it), training stops and the row is
     left as the server wrote it."""
     params = _take(db, job_id)
+    with db.read() as s:
+        kind = cast(Job, s.get(Job, job_id)).kind  # _take found it
     with job_queue.Heartbeat(db, job_id) as heartbeat:
+        if kind == SCREEN_JOB:
+            return _run_screen(db, job_id, params)
         return _run_taken(db, job_id, params, heartbeat, on_progress)
+
+
+SCREEN_JOB = "screen_bc"
+
+
+def _run_screen(db: Database, job_id: int, params: dict[str, Any]) -> dict[str, Any]:
+    """A screening job (app.services.screening): no epochs, so no progress to report."""
+    from app.services import screening
+
+    try:
+        profile = screening.screen(
+            db,
+            [int(m) for m in params["model_ids"]],
+            int(params["study_id"]),
+            params.get("condition"),
+            actor=str(job_queue.owner_of(params) or "bc"),
+            job_id=job_id,
+        )
+        status, result, error = "done", {"screening_id": profile["screening_id"]}, None
+    except Exception as e:  # noqa: BLE001 - any failure is recorded on the job row
+        status, result, error = "failed", None, f"{type(e).__name__}: {e}"
+        log.exception("job %s failed", job_id)
+    with db.write() as s:
+        j = cast(Job, s.get(Job, job_id))  # this process took the job: its row exists
+        if j.status != "running":
+            return job_dict(j)
+        j.status, j.result, j.error, j.finished_at = status, result, error, utcnow()
+        audit.record(s, "bc", f"job_{status}", f"job:{job_id}", {"result": result})
+        return job_dict(j)
 
 
 def _run_taken(

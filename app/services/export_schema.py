@@ -258,7 +258,17 @@ TABLES: tuple[Table, ...] = (
             ),
             Col("participant_index", "integer", "row of the counterbalancing table (0-based)"),
             Col("status", "string", "planned, running, paused, completed, ended_early"),
-            Col("consent_version", "string", "version of the consent text agreed to"),
+            Col(
+                "consent_version",
+                "string",
+                "version of the consent text agreed to (v1: the paper form; text-<sha256 prefix>: "
+                "the study's consent text, in study.json)",
+            ),
+            Col(
+                "design_version",
+                "integer",
+                "the study's design version the session ran under (set when consent is recorded)",
+            ),
             Col("consented_at", "datetime", "when consent was recorded (UTC)"),
             Col("started_at", "datetime", "when the session started (UTC)"),
             Col("ended_at", "datetime", "when it was finished or ended early (UTC)"),
@@ -445,7 +455,9 @@ def codebook(package: dict[str, Any]) -> str:
         __doc__.split("\n\n", 1)[1].strip(),
         "",
         "`study.json` holds the study's design (kind, task, configuration: conditions, r_div, "
-        "counterbalancing design and seed, BC models, questionnaires); `manifest.json` the row "
+        "counterbalancing design and seed, BC models, questionnaires, consent text, rating question "
+        "and anchors, trials per section; its design version and whether it is archived); "
+        "`manifest.json` the row "
         "count and sha256 of every file and the audit-chain head at export time.",
         "",
     ]

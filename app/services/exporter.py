@@ -177,6 +177,8 @@ def export_study(
             "task": study.task,
             "source": study.source,
             "config": dict(study.config or {}),
+            "design_version": study.design_version,
+            "archived": study.archived,
         }
     with db.write() as s:
         audit.record(
@@ -584,7 +586,8 @@ def _sessions_and_trials(
             {
                 "session_id": sess.id, "participant": p.code, "participant_ref": p.external_ref,
                 "participant_index": sess.participant_index, "status": sess.status,
-                "consent_version": sess.consent_version, "consented_at": sess.consented_at,
+                "consent_version": sess.consent_version, "design_version": sess.design_version,
+                "consented_at": sess.consented_at,
                 "started_at": sess.started_at, "ended_at": sess.ended_at,
                 "pauses": len(pauses), "paused_seconds": float(paused) if pauses else 0.0,
                 "ended_early_reason": state.get("ended_reason"),

@@ -173,8 +173,9 @@ def queue_state(s: Session) -> dict[str, int]:
 # -- claiming -----------------------------------------------------------------------------------
 
 
-def claim_next(db: Database, limit: int | None = None, kind: str = "train_bc") -> int | None:
+def claim_next(db: Database, limit: int | None = None, kind: str | None = None) -> int | None:
     """Make the oldest queued job running, unless ``limit`` jobs run already; its id or None.
+    ``kind`` None: any kind (training and screening share the slots and the worker command).
 
     Exactly one caller gets each job, however many claim at once (see the module docstring).
     """
@@ -184,7 +185,9 @@ def claim_next(db: Database, limit: int | None = None, kind: str = "train_bc") -
             running = s.scalar(select(func.count()).select_from(Job).where(Job.status == "running"))
             if int(running or 0) >= limit:
                 return None
-        pick = select(Job.id).where(Job.status == "queued", Job.kind == kind)
+        pick = select(Job.id).where(Job.status == "queued")
+        if kind is not None:
+            pick = pick.where(Job.kind == kind)
         pick = pick.order_by(Job.id).limit(1)
         if _is_pg(s):
             pick = pick.with_for_update(skip_locked=True)

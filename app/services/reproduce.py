@@ -91,6 +91,8 @@ def reproduce(
         bc_results = bc(db, ids, {"hbf": hbf}) if bc else None
         if bc_results:
             ev["imitation_error"] = bc_results
+        screening_results = _screening(db, ids, bc_results, settings, log)
+        refinement_results = _refinement(db, ids, bc_results, settings, log)
         results: dict[str, Any] = {
             "generated": datetime.now(UTC).isoformat(),
             "code_version": code_version(),
@@ -162,6 +164,8 @@ def reproduce(
                 "settings": rbf["settings"],
             },
             "bc": bc_results,
+            "screening": screening_results,
+            "refinement": refinement_results,
             "kinematics": _kinematics(data),
             "seconds": None,
         }
@@ -184,6 +188,84 @@ def reproduce(
         return results
     finally:
         db.dispose()
+
+
+def _screening(
+    db: Database,
+    ids: dict[str, int],
+    bc_results: dict[str, Any] | None,
+    settings: AnalysisSettings,
+    log: Callable[[str], None],
+) -> dict[str, Any] | None:
+    """Issue #16: the trained models screened on the Wizard-of-Oz streams, their predicted RBFs
+    against the BC runs recorded live (None without BC models to screen)."""
+    model_ids = (bc_results or {}).get("model_ids")
+    if not model_ids:
+        return None
+    from app.services.screening import validate_published
+
+    t0 = time.perf_counter()
+    out = validate_published(db, ids["evaluation"], model_ids, settings)
+    out["seconds"] = round(time.perf_counter() - t0, 2)
+    same = [rid for rid, v in out["rbf"].items() if v["same_conclusion"]]
+    log(f"screening: predicted test reaches the recorded conclusion for {same or 'no RBF'}")
+    return out
+
+
+def _refinement(
+    db: Database,
+    ids: dict[str, int],
+    bc_results: dict[str, Any] | None,
+    settings: AnalysisSettings,
+    log: Callable[[str], None],
+) -> dict[str, Any] | None:
+    """Issue #16 item 3: guided BC (the first seed) refined toward the Wizard-of-Oz robot's
+    RBF-2 by each method, screened before and after on the evaluation study's streams (None
+    without BC models)."""
+    model_ids = (bc_results or {}).get("model_ids")
+    if not model_ids:
+        return None
+    from sqlalchemy import select
+
+    from app.services.errors import Invalid
+    from app.services.refinement import METHODS, TIME_SCALED_RBF, refine
+    from app.storage.models import BCModel
+
+    with db.read() as s:
+        guided = [
+            m.id
+            for m in s.scalars(select(BCModel).where(BCModel.id.in_(model_ids)))
+            if m.dataset == "guided"
+        ]
+    if not guided:
+        return None
+    out: dict[str, Any] = {}
+    for method in METHODS:
+        try:
+            r = refine(
+                db, min(guided), ids["evaluation"], method, [TIME_SCALED_RBF], "reproduce",
+                settings,
+            )  # fmt: skip
+        except Invalid as e:  # e.g. a model trained too briefly to reach: RBF-2 undefined
+            out[method] = {"error": str(e)}
+            log(f"refinement {method}: not possible: {e}")
+            continue
+        before, after = r["rbf_gap_before"][TIME_SCALED_RBF], r["rbf_gap_after"][TIME_SCALED_RBF]
+        e0, e1 = r["e_imit_before"], r["e_imit_after"]
+        r["target"] = {
+            **r["target"],
+            "issue_target": f"{TIME_SCALED_RBF} gap at least halved, e_imit within 5 %",
+            "gap_halved": None
+            if before is None or after is None
+            else abs(after) <= abs(before) / 2,
+            "e_imit_within_5_percent": None if not e0 or e1 is None else abs(e1 / e0 - 1) <= 0.05,
+        }
+        out[method] = r
+        log(
+            f"refinement {method}: {TIME_SCALED_RBF} gap {before} -> {after}, e_imit {e0} -> "
+            f"{e1} rad, {r['train_seconds']} s"
+        )
+    return out
 
 
 def _kinematics(data: PublishedDataset) -> dict[str, Any]:

@@ -10,19 +10,28 @@ action is validated and applied inside one write transaction (the write lock ord
 from __future__ import annotations
 
 from dataclasses import dataclass
+from datetime import datetime
 from typing import Any, cast
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.domain import session_flow as flow
-from app.domain.study import CONDITIONS_BY_KIND, StudyConfig, StudyKind, validate_condition
+from app.domain.study import (
+    CONDITIONS_BY_KIND,
+    PAPER_CONSENT_VERSION,
+    StudyConfig,
+    StudyKind,
+    validate_condition,
+)
 from app.services.errors import Conflict, Invalid, NotFound, ServiceError
 from app.services.importer import new_participant_code
 from app.services.ratings import check_episode_in_session
 from app.storage import audit
+from app.storage.audit import as_utc
 from app.storage.db import Database
 from app.storage.models import (
+    BCModel,
     Demographics,
     Episode,
     Participant,
@@ -36,11 +45,82 @@ from app.storage.models import (
     utcnow,
 )
 
-CONSENT_VERSION = "v1"
+# The version of consent recorded in a study without a consent text of its own (the paper form);
+# a study with one records StudyConfig.consent_version(), which changes with the text.
+CONSENT_VERSION = PAPER_CONSENT_VERSION
 
 
 # The runner's refusals are the services' kinds (app.services.errors); the name stays for callers.
 RunnerError = ServiceError
+
+
+class DesignInvalid(Invalid):
+    """A design its template cannot run; ``fields`` maps each wrong field (the form's names:
+    kind, natural_model, guided_model, …) to what is wrong with it."""
+
+    def __init__(self, fields: dict[str, str]) -> None:
+        super().__init__("study design: " + "; ".join(fields.values()))
+        self.fields = fields
+
+
+POLICY_SLOTS = ("natural", "guided")
+
+
+def design_problems(
+    s: Session, kind: str, config: StudyConfig, complete: bool = True
+) -> dict[str, str]:
+    """What keeps ``config`` from running as a ``kind`` study, by field; empty when it can.
+
+    ``complete``: an evaluation study must name both BC models. The API may leave them out
+    (to be chosen by PATCH before the first session); the console's form may not."""
+    if kind not in CONDITIONS_BY_KIND:
+        return {"kind": f"unknown study kind {kind!r}"}
+    out: dict[str, str] = {}
+    if kind == "evaluation":
+        for slot in POLICY_SLOTS:
+            field = f"{slot}_model"
+            mid = config.models.get(slot)
+            if mid is None:
+                if complete:
+                    out[field] = f"Choose the {slot} BC model: the {slot} BC section runs it."
+                continue
+            m = s.get(BCModel, mid)
+            if m is None:
+                out[field] = f"BC model #{mid} does not exist."
+            elif m.archived:
+                out[field] = f"BC model #{mid} is archived: choose a current one."
+            elif m.dataset in POLICY_SLOTS and m.dataset != slot:
+                out[field] = (
+                    f"BC model #{mid} was trained on the {m.dataset} demonstrations, "
+                    f"not the {slot} ones."
+                )
+            else:
+                trained_on = s.get(Study, m.study_id)
+                if trained_on is not None and trained_on.task != config.task:
+                    out[field] = (
+                        f"BC model #{mid} was trained for the {trained_on.task} task, "
+                        f"not {config.task}."
+                    )
+        extra = sorted(set(config.models) - set(POLICY_SLOTS))
+        if extra:
+            out["models"] = f"unknown BC model slots {extra}: use natural and guided"
+    elif config.models:
+        out["natural_model"] = "Only an evaluation study runs BC models: choose none."
+    if not out:
+        # Plan one participant, so an impossible configuration fails now, not with a participant.
+        try:
+            flow.plan_session(
+                cast(StudyKind, kind), config, 0, natural_trials=config.natural_trials
+            )  # a kind of CONDITIONS_BY_KIND: checked above
+        except (ValueError, KeyError) as e:
+            out["kind"] = f"study configuration: {e}"
+    return out
+
+
+def _check_design(s: Session, kind: str, config: StudyConfig, complete: bool) -> None:
+    problems = design_problems(s, kind, config, complete)
+    if problems:
+        raise DesignInvalid(problems)
 
 
 def create_study(
@@ -50,18 +130,19 @@ def create_study(
     config: StudyConfig,
     actor: str,
     owner_id: int | None = None,
+    complete: bool = False,
 ) -> int:
-    """The new study's id; ``owner_id`` (the creating account) becomes its owner."""
-    if kind not in CONDITIONS_BY_KIND:
-        raise Invalid(f"unknown study kind {kind!r}")
-    # Plan one participant now, so an impossible configuration fails at creation, not later.
-    try:
-        flow.plan_session(
-            cast(StudyKind, kind), config, 0, natural_trials=config.natural_trials
-        )  # a kind of CONDITIONS_BY_KIND: checked above
-    except (ValueError, KeyError) as e:
-        raise Invalid(f"study configuration: {e}") from None
+    """The new study's id; ``owner_id`` (the creating account) becomes its owner.
+    ``complete``: see :func:`design_problems`."""
+    # A name of spaces made an empty, unclickable row in the study list; two studies of one
+    # name cannot be told apart there.
+    name = name.strip()
+    if not name:
+        raise DesignInvalid({"name": "Give the study a name."})
     with db.write() as s:
+        if s.scalar(select(Study.id).where(func.lower(Study.name) == name.lower())) is not None:
+            raise DesignInvalid({"name": f"A study named “{name}” already exists: choose another."})
+        _check_design(s, kind, config, complete)
         st = Study(name=name, kind=kind, task=config.task, config=config.model_dump())
         s.add(st)
         s.flush()
@@ -69,6 +150,197 @@ def create_study(
             s.add(StudyMember(study_id=st.id, user_id=owner_id, role="owner"))
         audit.record(s, actor, "study_created", f"study:{st.id}", {"kind": kind, "name": name})
         return st.id
+
+
+def design_started(s: Session, study_id: int) -> datetime | None:
+    """When the study's first session started, or None: the design is editable until then.
+
+    A session has started once its consent is recorded (the participant agreed to this design)
+    or it has left "planned"; any episode or rating stored for the study counts too (imported
+    or recorded outside a session's plan). The earliest such time is the answer."""
+    times: list[datetime] = []
+    for consented, started, created, status in s.execute(
+        select(
+            StudySession.consented_at,
+            StudySession.started_at,
+            StudySession.created_at,
+            StudySession.status,
+        ).where(StudySession.study_id == study_id)
+    ):
+        if consented is not None or started is not None or status != "planned":
+            times.append(as_utc(consented or started or created))
+    first_episode = s.scalar(
+        select(func.min(Episode.created_at)).where(Episode.study_id == study_id)
+    )
+    if first_episode is not None:
+        times.append(as_utc(first_episode))
+    first_rating = s.scalar(
+        select(func.min(Rating.created_at))
+        .join(StudySession, StudySession.id == Rating.session_id)
+        .where(StudySession.study_id == study_id)
+    )
+    if first_rating is not None:
+        times.append(as_utc(first_rating))
+    return min(times) if times else None
+
+
+def _study(s: Session, study_id: int) -> Study:
+    study = s.get(Study, study_id)
+    if study is None:
+        raise NotFound(f"study {study_id} not found")
+    return study
+
+
+def _frozen(s: Session, study: Study) -> None:
+    if study.source:
+        raise Invalid("published studies are read-only: clone it as a new study")
+    since = design_started(s, study.id)
+    if since is not None:
+        raise Conflict(
+            f"the design of study {study.id} is frozen: its first session started "
+            f"{since:%Y-%m-%d %H:%M} UTC; clone it as a new study to change the design"
+        )
+
+
+def design(db: Database, study_id: int) -> dict[str, Any]:
+    """The study's design as the edit form and the API show it."""
+    with db.read() as s:
+        st = _study(s, study_id)
+        since = design_started(s, study_id)
+        cfg = _config(st)
+        return {
+            "id": st.id,
+            "name": st.name,
+            "kind": st.kind,
+            "source": st.source,
+            "design_version": st.design_version,
+            "archived": st.archived,
+            "frozen": since is not None or st.source is not None,
+            "started_at": since,
+            "config": cfg.model_dump(),
+            "problems": list(design_problems(s, st.kind, cfg).values()),
+        }
+
+
+def update_design(
+    db: Database,
+    study_id: int,
+    actor: str,
+    name: str | None = None,
+    kind: str | None = None,
+    config: StudyConfig | None = None,
+    complete: bool = False,
+) -> dict[str, Any]:
+    """Change a study's name, template or configuration while no session has started
+    (Conflict after: :func:`design_started`). The sessions planned so far are planned again
+    under the new design, and the design version goes up by one."""
+    with db.write() as s:
+        st = _study(s, study_id)
+        _frozen(s, st)
+        new_kind = kind if kind is not None else st.kind
+        cfg = config if config is not None else _config(st)
+        if name is not None:
+            name = name.strip()
+            if not name:
+                raise DesignInvalid({"name": "Give the study a name."})
+            other = s.scalar(
+                select(Study.id).where(func.lower(Study.name) == name.lower(), Study.id != st.id)
+            )
+            if other is not None:
+                raise DesignInvalid(
+                    {"name": f"A study named “{name}” already exists: choose another."}
+                )
+        _check_design(s, new_kind, cfg, complete)
+        # Against the stored config as it loads (defaults filled in): an old config that only
+        # lacks the newer fields is no change.
+        before = {"name": st.name, "kind": st.kind, **_config(st).model_dump()}
+        after = {"name": name if name is not None else st.name, "kind": new_kind,
+                 **cfg.model_dump()}  # fmt: skip
+        changed = sorted(k for k in after if before.get(k) != after[k])
+        if changed:
+            st.name, st.kind, st.task = after["name"], new_kind, cfg.task
+            st.config = cfg.model_dump()
+            st.design_version += 1
+            _replan(s, st)
+            audit.record(
+                s,
+                actor,
+                "study_design_edited",
+                f"study:{st.id}",
+                {"changed": changed, "design_version": st.design_version},
+            )
+    return design(db, study_id)
+
+
+def _replan(s: Session, study: Study) -> None:
+    """Plan the study's (not yet started) sessions again: their sections and trials as the
+    edited design has them."""
+    for sess in s.scalars(select(StudySession).where(StudySession.study_id == study.id)):
+        if sess.participant_index is None:
+            continue
+        for sec in list(s.scalars(select(Section).where(Section.session_id == sess.id))):
+            for tr in list(s.scalars(select(Trial).where(Trial.section_id == sec.id))):
+                s.delete(tr)
+            s.delete(sec)
+        s.flush()
+        _plan_rows(s, study, sess)
+
+
+def _plan_rows(s: Session, study: Study, sess: StudySession) -> None:
+    cfg = _config(study)
+    index = cast(int, sess.participant_index)  # only planned sessions come here
+    plan = flow.plan_session(_kind(study), cfg, index, natural_trials=cfg.natural_trials)
+    for sec in plan.sections:
+        row = Section(
+            session_id=sess.id,
+            position=sec.position,
+            condition=validate_condition(sec.condition, study.kind),
+            block=sec.block,
+        )
+        s.add(row)
+        s.flush()
+        for t in sec.trials:
+            s.add(Trial(section_id=row.id, position=t.trial_position, status="planned"))
+
+
+def clone_study(
+    db: Database, study_id: int, actor: str, owner_id: int | None = None, name: str | None = None
+) -> int:
+    """A new study with the same template and configuration (no participants, no data), owned
+    by ``owner_id``: how a frozen or published design is changed."""
+    with db.read() as s:
+        st = _study(s, study_id)
+        kind, cfg = st.kind, _config(st)
+        new_name = name or _free_name(s, st.name)
+    new_id = create_study(db, new_name, kind, cfg, actor, owner_id=owner_id)
+    with db.write() as s:
+        audit.record(s, actor, "study_cloned", f"study:{new_id}", {"from_study": study_id})
+    return new_id
+
+
+def _free_name(s: Session, name: str) -> str:
+    """“name (copy)”, or “name (copy 2)”… when that is taken (study names are unique)."""
+    taken = {n.lower() for n in s.scalars(select(Study.name))}
+    for i in range(1, len(taken) + 2):
+        suffix = " (copy)" if i == 1 else f" (copy {i})"
+        candidate = name[: 200 - len(suffix)] + suffix
+        if candidate.lower() not in taken:
+            return candidate
+    raise AssertionError("unreachable: more candidates than taken names")
+
+
+def set_archived(db: Database, study_id: int, archived: bool, actor: str) -> dict[str, Any]:
+    """Archive (hide from the list, refuse new participants) or unarchive a study."""
+    with db.write() as s:
+        st = _study(s, study_id)
+        if st.source:
+            raise Invalid("published studies are read-only")
+        if st.archived != archived:
+            st.archived = archived
+            audit.record(
+                s, actor, "study_archived" if archived else "study_unarchived", f"study:{st.id}"
+            )
+    return design(db, study_id)
 
 
 def _config(study: Study) -> StudyConfig:
@@ -89,11 +361,14 @@ def add_participant(
             raise NotFound(f"study {study_id} not found")
         if study.source:
             raise Invalid("published studies are read-only: create a new study")
+        if study.archived:
+            raise Conflict(
+                f"study {study_id} ({study.name}) is archived: it takes no new participants "
+                "(unarchive it on its page first)"
+            )
         index = len(
             list(s.scalars(select(StudySession.id).where(StudySession.study_id == study_id)))
         )
-        cfg = _config(study)
-        plan = flow.plan_session(_kind(study), cfg, index, natural_trials=cfg.natural_trials)
         p = Participant(code=new_participant_code())
         s.add(p)
         s.flush()
@@ -108,17 +383,7 @@ def add_participant(
         )
         s.add(sess)
         s.flush()
-        for sec in plan.sections:
-            row = Section(
-                session_id=sess.id,
-                position=sec.position,
-                condition=validate_condition(sec.condition, study.kind),
-                block=sec.block,
-            )
-            s.add(row)
-            s.flush()
-            for t in sec.trials:
-                s.add(Trial(section_id=row.id, position=t.trial_position, status="planned"))
+        _plan_rows(s, study, sess)
         audit.record(s, actor, "participant_added", f"session:{sess.id}", {"code": p.code})
         return {"participant_id": p.id, "code": p.code, "session_id": sess.id, "index": index}
 
@@ -205,10 +470,13 @@ def session_view(db: Database, session_id: int) -> dict[str, Any]:
             "status": ld.session.status,
             "step": step.to_dict(),
             "message": step.message,
-            "progress": flow.progress(ld.plan, ld.facts),
+            "progress": progress_view(ld.plan, ld.facts, step),
             "plan": ld.plan.to_dict(),
             "open_rating": (ld.session.state or {}).get("open_rating"),
             "questionnaires": _config(ld.study).questionnaires,
+            "consent_version": _config(ld.study).consent_version(),
+            "consent_text": _config(ld.study).consent_text,
+            "design_version": ld.session.design_version or ld.study.design_version,
             # Whether a tablet is paired; its link itself comes from GET /api/sessions/{id}/tablet
             # (experimenters only), pairing again issues a new link and revokes the old one.
             "tablet_paired": cast(  # a count is never None
@@ -223,6 +491,35 @@ def session_view(db: Database, session_id: int) -> dict[str, Any]:
             "trial_id": ld.trial_ids.get(step.trial.key) if step.trial else None,
             "redo_target": _redo(ld),
         }
+
+
+def progress_view(
+    plan: flow.SessionPlan, facts: flow.SessionFacts, step: flow.Step
+) -> dict[str, Any]:
+    """The domain's progress, plus ``completed`` (finished and not skipped: the domain's
+    ``done`` counts a skipped trial as finished) and each trial's status for the plan table:
+    done, skipped (with its reason), current or pending."""
+    pr = flow.progress(plan, facts)
+    trials = []
+    for t in plan.trials:
+        tf = facts.trial(t.key)
+        if tf.skipped is not None:
+            status = "skipped"
+        elif flow.trial_finished(t, tf):
+            status = "done"
+        elif step.trial is not None and step.trial.key == t.key:
+            status = "current"
+        else:
+            status = "pending"
+        trials.append(
+            {
+                "section_position": t.section_position,
+                "trial_position": t.trial_position,
+                "status": status,
+                "reason": tf.skipped,
+            }
+        )
+    return pr | {"completed": pr["done"] - pr["skipped"], "trials": trials}
 
 
 def _redo(ld: Loaded) -> dict[str, Any] | None:
@@ -244,6 +541,13 @@ def act(db: Database, session_id: int, action: flow.Action, actor: str) -> dict[
 def apply_in(s: Session, session_id: int, action: flow.Action, actor: str) -> bool:
     """:func:`act` inside the caller's transaction; True when something was stored."""
     ld = _load(s, session_id, planless_ok=action.kind in PLANLESS_ACTIONS)
+    if action.kind == "consent" and not ld.facts.consented:
+        wanted = _config(ld.study).consent_version()
+        if action.consent_version != wanted:
+            raise Conflict(
+                f"consent version {action.consent_version!r} is not this study's consent text "
+                f"({wanted}): reload the page and read the participant the current text"
+            )
     try:
         after = flow.apply_action(ld.plan, ld.facts, action)
     except flow.FlowError as e:
@@ -279,6 +583,8 @@ def _store(s: Session, ld: Loaded, after: flow.SessionFacts, a: flow.Action) -> 
     now = utcnow()
     if after.consented and not before.consented:
         sess.consent_version, sess.consented_at = after.consent_version, now
+        # Consent freezes the design: the version now is the one the session runs under.
+        sess.design_version = ld.study.design_version
     if after.status != before.status:
         sess.status = after.status
         if after.status == "running" and sess.started_at is None:
@@ -398,6 +704,7 @@ def study_overview(db: Database, study_id: int) -> dict[str, Any]:
             )
         )
         rows = []
+        skipped: list[dict[str, Any]] = []
         for sess in sessions:
             p = cast(Participant, s.get(Participant, sess.participant_id))
             row = {
@@ -409,11 +716,25 @@ def study_overview(db: Database, study_id: int) -> dict[str, Any]:
             if sess.participant_index is not None:
                 ld = _load(s, sess.id)
                 pr = flow.progress(ld.plan, ld.facts)
+                # A skipped trial is finished but not done: it has no recording to analyse.
                 row |= {
-                    "done": pr["done"],
+                    "done": pr["done"] - pr["skipped"],
+                    "skipped": pr["skipped"],
                     "total": pr["total"],
                     "step": flow.next_step(ld.plan, ld.facts).kind,
                 }
+                for (sp, tp), tf in sorted(ld.facts.trials.items()):
+                    if tf.skipped is not None:
+                        skipped.append(
+                            {
+                                "session_id": sess.id,
+                                "participant": p.code,
+                                "section": sp,
+                                "condition": ld.plan.section(sp).condition,
+                                "trial": tp,
+                                "reason": tf.skipped,
+                            }
+                        )
             rows.append(row)
         eps = list(s.scalars(select(Episode).where(Episode.study_id == study_id)))
         rated = set(
@@ -427,6 +748,7 @@ def study_overview(db: Database, study_id: int) -> dict[str, Any]:
         health = {
             "episodes": len(eps),
             "incomplete": [e.id for e in eps if e.incomplete],
+            "skipped": skipped,
             "excluded": [{"id": e.id, "reason": e.excluded_reason} for e in eps if e.excluded],
             "missing_ratings": [
                 e.id
@@ -450,4 +772,7 @@ def study_overview(db: Database, study_id: int) -> dict[str, Any]:
             "participants": rows,
             "order_table": table,
             "health": health,
+            # Said on the study page before a participant comes (an API-made evaluation study
+            # may still lack its models).
+            "design_problems": list(design_problems(s, study.kind, cfg).values()),
         }

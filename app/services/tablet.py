@@ -33,15 +33,17 @@ from sqlalchemy.orm import Session
 from app.domain.questionnaires import get_block
 from app.domain.questionnaires import item as questionnaire_item
 from app.domain.session_flow import Action
+from app.domain.study import DEFAULT_RATING_QUESTION, StudyConfig
 from app.services import runner
 from app.services.errors import Invalid, NotFound, ServiceError
-from app.services.ratings import LIKERT_ANCHORS, RatingResult, latest_answer, submit_rating
+from app.services.ratings import RatingResult, latest_answer, submit_rating
 from app.storage import audit
 from app.storage.audit import as_utc
 from app.storage.db import Database
 from app.storage.models import AuditEvent, Rating, Study, StudySession, TabletToken, utcnow
 
-QUESTION = "How well did the robot perform the fist bump?"
+# The question of a study that does not set its own (each study's is StudyConfig.rating_question).
+QUESTION = DEFAULT_RATING_QUESTION
 
 UNKNOWN_TOKEN = "unknown or revoked tablet link: ask the experimenter to pair again"
 MOVED_ON = (
@@ -191,6 +193,15 @@ def _open_questionnaire(db: Database, session_id: int) -> list[str]:
         return list(_state(s, session_id).get("open_questionnaire") or [])
 
 
+def _rating_text(db: Database, session_id: int) -> dict[str, Any]:
+    """The study's rating question and its scale's anchors, as the tablet shows them."""
+    with db.read() as s:
+        sess = s.get(StudySession, session_id)
+        study = s.get(Study, sess.study_id) if sess else None
+        cfg = StudyConfig.model_validate((study.config if study else None) or {})
+    return {"question": cfg.rating_question, "anchors": cfg.anchors_by_value()}
+
+
 def _answered(db: Database, session_id: int) -> list[str]:
     with db.read() as s:
         return sorted(
@@ -284,8 +295,7 @@ def tablet_state(db: Database, token: str) -> dict[str, Any]:
                 "open": False,
                 "episode_id": ch.episode_id,
                 "item": ch.item,
-                "question": QUESTION,
-                "anchors": LIKERT_ANCHORS,
+                **_rating_text(db, sid),
                 "answer": {"value": ch.value, "rating_id": ch.id, "changeable": True},
             }
         with db.read() as s:
@@ -294,16 +304,23 @@ def tablet_state(db: Database, token: str) -> dict[str, Any]:
             # Only HBF collection has guided trials: other studies skip deriving the step.
             study = s.get(Study, sess.study_id) if sess else None
             guided = study is not None and study.kind == "hbf_collection"
+            consented = sess is not None and sess.consented_at is not None
+            consent_text = StudyConfig.model_validate(
+                (study.config if study else None) or {}
+            ).consent_text
         if status in ("completed", "ended_early"):
             return {"open": False, "finished": True}
+        if not consented and consent_text and status not in ("completed", "ended_early"):
+            # Before consent the participant reads the study's consent text on the tablet
+            # while the experimenter goes through it; consent itself is recorded at the desk.
+            return {"open": False, "consent": consent_text}
         instruction = _guided_instruction(db, sid) if guided else None
         return {"open": False, "instruction": instruction} if instruction else {"open": False}
     return {
         "open": True,
         "episode_id": open_["episode_id"],
         "item": open_.get("item", "performance"),
-        "question": QUESTION,
-        "anchors": LIKERT_ANCHORS,
+        **_rating_text(db, sid),
     }
 
 

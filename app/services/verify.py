@@ -19,13 +19,14 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, cast
 
-from sqlalchemy import func, select
+import numpy as np
+from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from app.domain.study import episode_hash
 from app.storage import audit, ledger, repo
 from app.storage.db import Database
-from app.storage.models import STEP_ARRAYS, Episode, Step
+from app.storage.models import STEP_ARRAYS, Episode
 
 # Every step array; arrays an episode never recorded (None) are left out of the hash, as the
 # importer and the recorder do.
@@ -76,21 +77,31 @@ def check_database(
     return rep
 
 
+# Episodes are checked in chunks: one query per chunk instead of two per episode (verify ran
+# one round trip per episode, seconds on the published data), memory bounded by the chunk.
+_CHUNK = 100
+
+
 def _episodes(s: Session) -> list[str]:
     problems: list[str] = []
-    ids = list(
-        s.scalars(select(Episode.id).where(Episode.content_hash.is_not(None)).order_by(Episode.id))
+    rows = list(
+        s.execute(
+            select(Episode.id, Episode.content_hash, Episode.n_steps)
+            .where(Episode.content_hash.is_not(None))
+            .order_by(Episode.id)
+        )
     )
-    for eid in ids:
-        ep = cast(Episode, s.get(Episode, eid))  # eid was just read from the table
-        arrays = repo.episode_arrays(s, eid, HASHED_FIELDS)
-        got = episode_hash({k: arrays[k] for k in HASHED_FIELDS})
-        if got != ep.content_hash:
-            problems.append(f"episode {eid}: steps do not match its content hash")
-        n = s.scalar(select(func.count(Step.id)).where(Step.episode_id == eid))
-        if n != ep.n_steps:
-            problems.append(f"episode {eid}: n_steps {ep.n_steps} but {n} steps stored")
-        s.expunge_all()
+    for i in range(0, len(rows), _CHUNK):
+        chunk = rows[i : i + _CHUNK]
+        arrays = repo.load_step_arrays(s, [r.id for r in chunk], HASHED_FIELDS)
+        for r in chunk:
+            a = arrays[r.id]
+            got = episode_hash({k: a[k] for k in HASHED_FIELDS})
+            if got != r.content_hash:
+                problems.append(f"episode {r.id}: steps do not match its content hash")
+            n = len(cast(np.ndarray, a["t"]))
+            if n != r.n_steps:
+                problems.append(f"episode {r.id}: n_steps {r.n_steps} but {n} steps stored")
     return problems
 
 

@@ -13,7 +13,9 @@ The hook sits on the write session factory (``Database.write``), so no code path
 through the ORM can forget it. Steps are not tracked row by row: a complete episode's
 ``content_hash`` covers every step array, and that hash is part of the episode's digest.
 ``Episode.n_steps`` is left out of the digest because the recorder updates it on every flush
-while an episode runs; ``verify`` checks it against the stored steps instead.
+while an episode runs; ``verify`` checks it against the stored steps instead. Columns added
+later (:data:`ADDED_LATER`) enter a row's digest once they differ from the value the rows
+had before the column existed.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ from app.storage.models import (
 # Per tracked model: the columns whose content enters the digest. (type[Any]: every tracked
 # model has ``__tablename__`` and an ``id`` column, which the declarative Base does not declare.)
 TRACKED: dict[type[Any], tuple[str, ...]] = {
-    Study: ("name", "kind", "task", "config", "source"),
+    Study: ("name", "kind", "task", "config", "source", "design_version", "archived"),
     Participant: ("code", "external_ref", "excluded", "excluded_reason"),
     StudySession: (
         "study_id",
@@ -53,6 +55,7 @@ TRACKED: dict[type[Any], tuple[str, ...]] = {
         "ended_at",
         "participant_index",
         "state",
+        "design_version",
     ),
     Section: ("session_id", "position", "condition", "block"),
     Trial: ("section_id", "position", "status", "skipped_reason"),
@@ -93,6 +96,14 @@ TRACKED: dict[type[Any], tuple[str, ...]] = {
     ),
 }
 TABLES = {m.__tablename__: m for m in TRACKED}
+# Columns added after rows were first recorded, with the value every earlier row has: a row
+# holding it leaves the column out of its digest, so the digests recorded before the column
+# existed still vouch for it (and any other value enters the digest like every column).
+ADDED_LATER: dict[tuple[type[Any], str], Any] = {
+    (Study, "design_version"): 1,
+    (Study, "archived"): False,
+    (StudySession, "design_version"): None,
+}
 ROWS_ACTION = "rows"
 
 
@@ -110,8 +121,16 @@ def row_key(obj: Any) -> str:
 
 
 def row_digest(obj: Any) -> str:
-    fields = TRACKED[type(obj)]
-    content = [row_key(obj), {f: _canonical(getattr(obj, f)) for f in fields}]
+    model = type(obj)
+    values = {f: getattr(obj, f) for f in TRACKED[model]}
+    content = [
+        row_key(obj),
+        {
+            f: _canonical(v)
+            for f, v in values.items()
+            if (model, f) not in ADDED_LATER or v != ADDED_LATER[(model, f)]
+        },
+    ]
     blob = json.dumps(content, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(blob.encode()).hexdigest()
 

@@ -22,6 +22,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    text,
 )
 from sqlalchemy import false as sa_false
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
@@ -51,6 +52,11 @@ class Study(Base):
     # "published:<experiment folder>" for imported studies: makes a re-import find its study.
     source: Mapped[str | None] = mapped_column(String(200), unique=True)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    # Counts the design's saved versions (1: as created); each edit before the first session
+    # adds one, and a session stores the version it ran under.
+    design_version: Mapped[int] = mapped_column(Integer, default=1, server_default=text("1"))
+    # Hidden from the study list and closed to new participants; its data stays as it is.
+    archived: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sa_false())
     sessions: Mapped[list[StudySession]] = relationship(back_populates="study")
     __table_args__ = (CheckConstraint(f"kind IN {STUDY_KINDS}", name="ck_study_kind"),)
 
@@ -91,6 +97,9 @@ class StudySession(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     # Position of the participant in the study's counterbalancing table (re-derives orders).
     participant_index: Mapped[int | None] = mapped_column(Integer)
+    # The study's design version (Study.design_version) when consent was recorded: the design
+    # is frozen from then on, so it is the version the whole session ran under.
+    design_version: Mapped[int | None] = mapped_column(Integer)
     # Runner facts that are not rows elsewhere: breaks taken, the rating currently open on
     # the tablet, why the session ended early.
     state: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)

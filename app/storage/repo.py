@@ -229,6 +229,7 @@ def study_counts(s: Session) -> list[dict[str, Any]]:
             "participants": int(n_part.get(st.id, 0)),
             "episodes": int(n_ep.get(st.id, 0)),
             "created_at": st.created_at.isoformat() if st.created_at else None,
+            "archived": st.archived,
         }
         for st in studies
     ]

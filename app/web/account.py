@@ -106,3 +106,60 @@ def logout(request: Request, db: DbDep, user: UserDep) -> RedirectResponse:
     resp.delete_cookie(auth.COOKIE)
     resp.delete_cookie(auth.CSRF_COOKIE)
     return resp
+
+
+# -- the user's own password --------------------------------------------------------------------
+
+
+def _password_page(
+    request: Request, user: auth.CurrentUser, errors: dict[str, str] | None = None
+) -> HTMLResponse:
+    return templates.TemplateResponse(
+        request,
+        "account_password.html",
+        {
+            "me": user,
+            "csrf": user.csrf,
+            "errors": errors or {},
+            "done": request.query_params.get("done") == "1",
+        },
+        status_code=422 if errors else 200,
+    )
+
+
+@router.get("/account/password", response_class=HTMLResponse)
+def password_form(request: Request, user: UserDep) -> HTMLResponse:
+    return _password_page(request, user)
+
+
+@router.post("/account/password", response_class=HTMLResponse, response_model=None)
+def change_password(
+    request: Request,
+    db: DbDep,
+    user: UserDep,
+    current: str = Form(""),
+    new: str = Form(""),
+    confirm: str = Form(""),
+) -> Response:
+    """A new password ends every login session of the account (a stolen cookie dies with the
+    old password); this browser is logged in again at once with a fresh session, so the one
+    who changed it is not sent to the login page."""
+    errors: dict[str, str] = {}
+    if accounts.authenticate(db, user.username, current) is None:
+        errors["current"] = "This is not your current password."
+    try:
+        accounts.check_password(new, user.username)
+    except accounts.AuthError as e:
+        errors["new"] = str(e).removeprefix("password: ").capitalize() + "."
+    if "new" not in errors and new == current:
+        errors["new"] = "Choose a password different from the current one."
+    if new != confirm:
+        errors["confirm"] = "The two new passwords differ."
+    if errors:
+        return _password_page(request, user, errors)
+    accounts.set_password(db, user.id, new, user.username)
+    value, csrf = accounts.start_session(db, user.id)
+    done = RedirectResponse("/account/password?done=1", status_code=303)
+    auth.set_login_cookies(done, request, value, csrf)
+    log.info("password changed: %s (user %s)", user.username, user.id)
+    return done

@@ -14,6 +14,7 @@ from pydantic import BaseModel, Field
 from sqlalchemy.orm import Session
 
 from app.services import access, exporter
+from app.services.episode_status import episode_status
 from app.services.exporter import neutralise
 from app.services.outcomes import AnswerRow, RatingRow, answer_rows, rating_rows
 from app.services.ratings import list_ratings, submit_rating
@@ -48,12 +49,34 @@ class EpisodePage(BaseModel):
     page_size: int
 
 
+class EpisodeExclusion(BaseModel):
+    reason: str | None
+    by: str | None = Field(description="who excluded it (from the audit trail)")
+    at: str | None = Field(description="when (ISO 8601, UTC)")
+
+
+class EpisodeIncomplete(BaseModel):
+    reason: str = Field(description="how the recording ended (from its flags)")
+    steps: int = Field(description="steps recorded")
+    expected_steps: int = Field(description="the task's steps")
+
+
+class EpisodeStatusOut(BaseModel):
+    """The episode page's status box (app.services.episode_status)."""
+
+    excluded: EpisodeExclusion | None
+    incomplete: EpisodeIncomplete | None
+    content_hash: str | None
+    hash_note: str | None = Field(description="why there is no content hash")
+
+
 class EpisodeDetail(EpisodeOut):
     """An episode with its step arrays (``null`` where the recording has none)."""
 
     arrays: dict[str, list[list[float]] | None]
     t: list[int]
     timestamp: list[float] | None
+    status: EpisodeStatusOut
 
 
 LikertValue = Annotated[
@@ -155,6 +178,7 @@ def episode(episode_id: int, s: ReadSessionDep, user: UserDep) -> EpisodeDetail:
             "arrays": {k: None if (a := arrays[k]) is None else a.tolist() for k in STEP_ARRAYS},
             "t": [] if t is None else t.tolist(),
             "timestamp": None if timestamp is None else timestamp.tolist(),
+            "status": episode_status(s, episode_id, info.session_id),
         }
     )
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from typing import Any
+from urllib.parse import urlencode
 
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import HTMLResponse
@@ -17,7 +18,7 @@ from app.services.outcomes import outcomes_summary
 from app.storage import repo
 from app.storage.models import Study
 from app.web.deps import DbDep, ReadSessionDep, UserDep
-from app.web.svg import line_chart, strip_chart
+from app.web.svg import condition_colour, line_chart, strip_chart
 
 templates = Jinja2Templates(directory=str(ROOT / "templates"))
 
@@ -38,6 +39,16 @@ def fmt_num(v: object, digits: int = 3) -> str:
 
 
 templates.env.filters["num"] = fmt_num
+
+
+def study_label(name: object, study_id: int) -> str:
+    """A study's name for a link; one of spaces (made before names were checked) would be an
+    empty, unclickable link."""
+    text = str(name or "").strip()
+    return text or f"(unnamed study #{study_id})"
+
+
+templates.env.filters["study_label"] = study_label
 router = APIRouter(include_in_schema=False)
 
 
@@ -46,7 +57,14 @@ PHASE_COLOURS = {"reach": "#1f77b4", "hold": "#2ca02c", "withdraw": "#ff7f0e", "
 
 def _with_charts(summary: dict[str, Any]) -> dict[str, Any]:
     for col in summary["columns"]:
-        col["chart"] = Markup(strip_chart(col["label"], col["values"], *col["scale"]))
+        col["chart"] = Markup(
+            strip_chart(
+                col["label"],
+                col["values"],
+                *col["scale"],
+                colour=condition_colour(col["condition"]),
+            )
+        )
     return summary
 
 
@@ -56,30 +74,107 @@ def index(request: Request, s: ReadSessionDep, user: UserDep) -> HTMLResponse:
     return templates.TemplateResponse(request, "index.html", {"studies": studies})
 
 
+EPISODES_PAGE_SIZE = 60
+# The study page's episode filters: GET parameters, kept in the paging links.
+EPISODE_FILTERS = ("condition", "participant", "state", "flag")
+EPISODE_STATES = {
+    "included": "included only",
+    "excluded": "excluded only",
+    "incomplete": "incomplete only",
+}
+
+
+def bounded_page(raw: str | None, pages: int) -> tuple[int, str | None]:
+    """The page to show for ``?page=raw`` among ``pages``, and a sentence when that is not
+    the page asked for (past the end, below 1, not a number)."""
+    if raw is None or raw.strip() == "":
+        return 1, None
+    try:
+        n = int(raw)
+    except ValueError:
+        return 1, f"“{raw[:40]}” is not a page number: showing page 1."
+    if n < 1:
+        return 1, f"There is no page {n}: pages start at 1. Showing page 1."
+    if n > pages:
+        return (
+            pages,
+            f"There is no page {n}: there {'is' if pages == 1 else 'are'} {pages}. Showing the last page.",
+        )
+    return n, None
+
+
+def filter_episodes(
+    episodes: list[repo.EpisodeInfo], filters: dict[str, str]
+) -> list[repo.EpisodeInfo]:
+    """The episodes the study page's filters keep (an empty filter keeps everything)."""
+    cond, code = filters.get("condition", ""), filters.get("participant", "")
+    state, flag = filters.get("state", ""), filters.get("flag", "")
+    out = []
+    for e in episodes:
+        if cond and e.condition != cond:
+            continue
+        if code and e.participant_code != code:
+            continue
+        if state == "included" and (e.excluded or e.incomplete or e.participant_excluded):
+            continue
+        if state == "excluded" and not (e.excluded or e.participant_excluded):
+            continue
+        if state == "incomplete" and not e.incomplete:
+            continue
+        if flag and flag not in (e.flags or []):
+            continue
+        out.append(e)
+    return out
+
+
 @router.get("/studies/{study_id}", response_class=HTMLResponse)
 def study_page(
-    request: Request, study_id: int, s: ReadSessionDep, db: DbDep, user: UserDep, page: int = 1
+    request: Request, study_id: int, s: ReadSessionDep, db: DbDep, user: UserDep, page: str = ""
 ) -> HTMLResponse:
     access.require(s, user, study_id, "viewer")
     st = s.get(Study, study_id)
     if st is None:
         raise HTTPException(404, f"study {study_id} not found")
-    size = 60
-    items, total = repo.list_episodes(s, study_id, offset=(max(page, 1) - 1) * size, limit=size)
+    # Filtered here, not in SQL: a study holds hundreds of episodes (light rows, no steps),
+    # and the choices offered come from the same list.
+    every, _ = repo.list_episodes(s, study_id)
+    filters = {k: request.query_params.get(k, "").strip() for k in EPISODE_FILTERS}
+    choices = {
+        "condition": sorted({e.condition for e in every}),
+        "participant": sorted({e.participant_code for e in every}),
+        "flag": sorted({f for e in every for f in (e.flags or [])}),
+    }
+    notes = []
+    if filters["state"] and filters["state"] not in EPISODE_STATES:
+        notes.append(f"“{filters['state'][:40]}” is not an episode state: the filter is ignored.")
+        filters["state"] = ""
+    kept = filter_episodes(every, filters)
+    size = EPISODES_PAGE_SIZE
+    pages = max(1, -(-len(kept) // size))
+    n, why = bounded_page(page, pages)
+    if why:
+        notes.append(why)
     overview = None
     if st.source is None:
         from app.services.runner import study_overview
 
         overview = study_overview(db, study_id)
+    active = {k: v for k, v in filters.items() if v}
     return templates.TemplateResponse(
         request,
         "study.html",
         {
             "study": st,
-            "episodes": items,
-            "total": total,
-            "page": max(page, 1),
-            "pages": max(1, -(-total // size)),
+            "episodes": kept[(n - 1) * size : n * size],
+            "total": len(every),
+            "shown": len(kept),
+            "page": n,
+            "pages": pages,
+            "page_notes": notes,
+            "filters": filters,
+            "filter_query": urlencode(active),
+            "choices": choices,
+            "states": EPISODE_STATES,
             "overview": overview,
             "outcomes": _with_charts(outcomes_summary(s, study_id)),
             "csrf": request.state.user.csrf,
@@ -159,8 +254,15 @@ def episode_page(
                 height=300,
             )
         )
+    from app.services.episode_status import episode_status
+
     return templates.TemplateResponse(
         request,
         "episode.html",
-        {"e": info, "charts": [Markup(c) for c in charts], "seg": seg},
+        {
+            "e": info,
+            "charts": [Markup(c) for c in charts],
+            "seg": seg,
+            "status": episode_status(s, episode_id, info.session_id),
+        },
     )

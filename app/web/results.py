@@ -15,7 +15,7 @@ from app.web.deps import DbDep, UserDep
 from app.web.errors import INVALID, NOT_FOUND
 from app.web.pages import templates
 from app.web.schemas import AnalysisQuery, StudyResults
-from app.web.svg import bar_chart
+from app.web.svg import bar_chart, condition_bars, condition_colour
 
 router = APIRouter()
 
@@ -52,6 +52,28 @@ def results_json(study_id: int, db: DbDep, user: UserDep, settings: SettingsDep)
     return _results(db, study_id, settings)
 
 
+# The fewest pairs for which a paired test is shown. The exact two-sided Wilcoxon signed-rank
+# test's smallest p is 2 / 2**n (every difference with the same sign): 0.0625 at n = 5, 0.031 at
+# n = 6, so below 6 pairs it cannot reach p < .05 whatever the data. The t-test can, but only by
+# leaning wholly on the normality of differences too few to check (Shapiro–Wilk needs n >= 3
+# and has almost no power below 6), so both tests, and the effect size and power built on them,
+# share the one minimum: a "p = 1" at n = 1 is not a finding.
+MIN_PAIRS = 6
+
+
+def paired_gate(n: int | None) -> str | None:
+    """Why a paired test is not shown (None: it is)."""
+    if n is not None and n >= MIN_PAIRS:
+        return None
+    return f"not computed: n = {n or 0}, needs at least {MIN_PAIRS} pairs"
+
+
+templates.env.globals["paired_gate"] = paired_gate
+templates.env.globals["MIN_PAIRS"] = MIN_PAIRS
+
+NO_RATINGS = "No ratings yet"
+
+
 def charts_for(r: dict[str, Any]) -> list[Markup]:
     kind = r["kind"]
     out: list[str] = []
@@ -63,35 +85,48 @@ def charts_for(r: dict[str, Any]) -> list[Markup]:
                 "Laplacian Score (lower = better; red = kept)",
                 "score",
                 highlight=rep,
+                empty="no demonstration could be scored",
             )
         )
     elif kind == "rbf_interpretation":
-        bars = []
+        groups = []
         for rid, v in r["rbfs"].items():
             d = v["likert"]["descriptives"]
-            bars += [(f"{rid} N", d["normal"]["mean"]), (f"{rid} D", d["diversion"]["mean"])]
-        out.append(bar_chart(bars, "Likert mean: normal (N) vs diversion (D)", "score", width=720))
+            groups.append(
+                (rid, [("normal", d["normal"]["mean"]), ("diversion", d["diversion"]["mean"])])
+            )
+        out.append(
+            condition_bars(
+                groups, "Likert mean: normal vs diversion", "score", width=720, empty=NO_RATINGS
+            )
+        )
         out.append(
             bar_chart(
                 [(rid, v["median_change"]) for rid, v in r["manipulation_check"].items()],
                 "Manipulation check: median change (diversion − normal)",
                 "own unit",
+                colours=[condition_colour("diversion")] * len(r["manipulation_check"]),
+                empty="no normal and diversion runs to compare",
             )
         )
     else:
         out.append(
-            bar_chart(
-                [(p, r["likert"][p]["mean"]) for p in POLICIES], "Likert mean by policy", "score"
+            condition_bars(
+                [("", [(p, r["likert"][p]["mean"]) for p in POLICIES])],
+                "Likert mean by policy",
+                "score",
+                empty=NO_RATINGS,
             )
         )
         for rid, v in r["rbf"].items():
             out.append(
-                bar_chart(
-                    [(p, v[p]["mean"]) for p in POLICIES],
+                condition_bars(
+                    [("", [(p, v[p]["mean"]) for p in POLICIES])],
                     f"{rid} {v['name']} by policy",
                     v["unit"],
                     width=360,
                     height=200,
+                    empty="no episode of any policy has this value",
                 )
             )
     return [Markup(c) for c in out]

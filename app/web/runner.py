@@ -3,18 +3,22 @@ controller's live view and emergency stop (proxied, so the browser talks to one 
 
 from __future__ import annotations
 
+from datetime import datetime
 from typing import Any, Literal
 
 import httpx
 from fastapi import APIRouter, Form, HTTPException, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import HTMLResponse, RedirectResponse, Response, StreamingResponse
 from pydantic import BaseModel, Field, ValidationError
 
 from app import signing
 from app.domain import session_flow as flow
-from app.domain.study import StudyConfig
+from app.domain.questionnaires import BLOCKS
+from app.domain.study import DEFAULT_RATING_ANCHORS, DEFAULT_RATING_QUESTION, StudyConfig
 from app.services import access, bc_training, exclusions, recording, runner
 from app.services.controller_client import ControllerClient
+from app.services.errors import Conflict
 from app.web.deps import DbDep, UserDep
 from app.web.errors import ErrorOut
 from app.web.pages import templates
@@ -96,6 +100,9 @@ class SessionView(BaseModel):
     plan: dict[str, Any]
     open_rating: dict[str, Any] | None
     questionnaires: list[str]
+    consent_version: str = Field(description="the version consent is recorded under")
+    consent_text: str = Field(description="read to the participant before consent (may be empty)")
+    design_version: int = Field(description="the study's design version the session runs under")
     tablet_paired: bool
     trial_id: int | None
     redo_target: RedoTarget | None
@@ -111,7 +118,10 @@ class OverviewRow(BaseModel):
     status: str
     excluded: bool
     # Absent for an imported session, which has no plan to make progress on.
-    done: int | None = None
+    done: int | None = Field(
+        None, description="trials finished with a recording (skipped not counted)"
+    )
+    skipped: int | None = None
     total: int | None = None
     step: str | None = None
 
@@ -121,9 +131,19 @@ class ExcludedEpisode(BaseModel):
     reason: str | None
 
 
+class SkippedTrial(BaseModel):
+    session_id: int
+    participant: str
+    section: int
+    condition: str
+    trial: int
+    reason: str
+
+
 class Health(BaseModel):
     episodes: int
     incomplete: list[int]
+    skipped: list[SkippedTrial]
     excluded: list[ExcludedEpisode]
     missing_ratings: list[int]
     orders_note: str | None = Field(None, description="why there is no order table")
@@ -135,6 +155,9 @@ class StudyOverview(BaseModel):
     participants: list[OverviewRow]
     order_table: list[list[str]] = Field(description="section conditions per participant index")
     health: Health
+    design_problems: list[str] = Field(
+        default_factory=list, description="what keeps the design from running, in words"
+    )
 
 
 class RecordingRequest(BaseModel):
@@ -160,6 +183,80 @@ def create_study(body: NewStudy, db: DbDep, user: UserDep) -> dict[str, Any]:
         db, body.name, body.kind, body.config, user.username, owner_id=user.id
     )
     return {"id": sid}
+
+
+class DesignEdit(BaseModel):
+    """What PATCH changes; a field left out stays as it is. ``config`` replaces the whole
+    configuration (read it from GET /api/studies/{id}/design, change it, send it back)."""
+
+    name: str | None = Field(None, min_length=1, max_length=200)
+    kind: Literal["hbf_collection", "rbf_interpretation", "evaluation"] | None = None
+    config: StudyConfig | None = None
+
+
+class CloneIn(BaseModel):
+    name: str | None = Field(None, min_length=1, max_length=200, description="default: “… (copy)”")
+
+
+class DesignOut(BaseModel):
+    id: int
+    name: str
+    kind: str
+    source: str | None
+    design_version: int = Field(description="1 as created, one more per saved edit")
+    archived: bool
+    frozen: bool = Field(description="a session has started: the design can only be cloned")
+    started_at: datetime | None = Field(description="when the first session started (UTC)")
+    config: dict[str, Any]
+    problems: list[str] = Field(description="what keeps the design from running, in words")
+
+
+@router.get(
+    "/api/studies/{study_id}/design", tags=["api"], response_model=DesignOut, responses=ERRORS
+)
+def get_design(study_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    access.require(db, user, study_id, "viewer")
+    return runner.design(db, study_id)
+
+
+@router.patch("/api/studies/{study_id}", tags=["api"], response_model=DesignOut, responses=ERRORS)
+def edit_design(study_id: int, body: DesignEdit, db: DbDep, user: UserDep) -> dict[str, Any]:
+    """409 once a session of the study has started: clone it instead."""
+    access.require(db, user, study_id, "owner")
+    return runner.update_design(
+        db, study_id, user.username, name=body.name, kind=body.kind, config=body.config
+    )
+
+
+@router.post(
+    "/api/studies/{study_id}/clone",
+    status_code=201,
+    tags=["api"],
+    response_model=Created,
+    responses=ERRORS,
+)
+def clone_study(
+    study_id: int, db: DbDep, user: UserDep, body: CloneIn | None = None
+) -> dict[str, Any]:
+    access.require(db, user, study_id, "viewer")
+    name = body.name if body else None
+    return {"id": runner.clone_study(db, study_id, user.username, owner_id=user.id, name=name)}
+
+
+@router.post(
+    "/api/studies/{study_id}/archive", tags=["api"], response_model=DesignOut, responses=ERRORS
+)
+def archive_study(study_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    access.require(db, user, study_id, "owner")
+    return runner.set_archived(db, study_id, True, user.username)
+
+
+@router.delete(
+    "/api/studies/{study_id}/archive", tags=["api"], response_model=DesignOut, responses=ERRORS
+)
+def unarchive_study(study_id: int, db: DbDep, user: UserDep) -> dict[str, Any]:
+    access.require(db, user, study_id, "owner")
+    return runner.set_archived(db, study_id, False, user.username)
 
 
 @router.get(
@@ -396,25 +493,62 @@ def controller_page(request: Request, user: UserDep, page: str = "live") -> Redi
     return RedirectResponse(f"{_controller(request)}{path}?ticket={ticket}", status_code=303)
 
 
-NEW_STUDY_DEFAULTS = {
+NEW_STUDY_DEFAULTS: dict[str, Any] = {
     "name": "",
     "kind": "hbf_collection",
     "r_div": "0.5",
     "order_design": "williams",
     "master_seed": "0",
     "natural_trials": "1",
+    "evaluation_trials": "1",
     "natural_model": "",
     "guided_model": "",
+    "consent_text": "",
+    "rating_question": DEFAULT_RATING_QUESTION,
+    **{f"rating_anchor_{i}": a for i, a in enumerate(DEFAULT_RATING_ANCHORS, start=1)},
+    "questionnaires": [],
 }
+ANCHOR_FIELDS = tuple(f"rating_anchor_{i}" for i in range(1, len(DEFAULT_RATING_ANCHORS) + 1))
+# Which template reads which field: the others are kept at their defaults (and the form hides
+# them), so a value typed for another template never changes this one's design.
+FIELDS_OF_KIND = {
+    "hbf_collection": {"natural_trials"},
+    "rbf_interpretation": {"r_div", "rating_question", *ANCHOR_FIELDS},
+    "evaluation": {
+        "evaluation_trials", "natural_model", "guided_model", "rating_question", *ANCHOR_FIELDS
+    },
+}  # fmt: skip
+# A StudyConfig field's error shown next to the form field that sets it.
+CONFIG_FIELD = {"models": "natural_model", "rating_anchors": "rating_anchor_1", "task": "kind"}
+
+
+def _values_of(study: dict[str, Any]) -> dict[str, Any]:
+    """The edit form's values: the study's design as the form's text fields."""
+    cfg = study["config"]
+    models = cfg.get("models") or {}
+    return {
+        "name": study["name"], "kind": study["kind"], "r_div": str(cfg["r_div"]),
+        "order_design": cfg["order_design"], "master_seed": str(cfg["master_seed"]),
+        "natural_trials": str(cfg["natural_trials"]),
+        "evaluation_trials": str(cfg["evaluation_trials"]),
+        "natural_model": str(models.get("natural", "")),
+        "guided_model": str(models.get("guided", "")),
+        "consent_text": cfg["consent_text"], "rating_question": cfg["rating_question"],
+        **dict(zip(ANCHOR_FIELDS, cfg["rating_anchors"], strict=True)),
+        "questionnaires": list(cfg["questionnaires"]),
+    }  # fmt: skip
 
 
 def _study_form(
     request: Request,
     db: DbDep,
     user: UserDep,
-    values: dict[str, str] | None = None,
+    values: dict[str, Any] | None = None,
     errors: dict[str, str] | None = None,
+    study: dict[str, Any] | None = None,
+    status: int | None = None,
 ) -> HTMLResponse:
+    """The new-study form, or (``study``) the same form prefilled to edit its design."""
     models = access.only_visible(db, user, bc_training.list_models(db), key="study_id")
     return templates.TemplateResponse(
         request,
@@ -424,8 +558,11 @@ def _study_form(
             "csrf": user.csrf,
             "values": {**NEW_STUDY_DEFAULTS, **(values or {})},
             "errors": errors or {},
+            "blocks": list(BLOCKS.values()),
+            "study": study,
+            "fields_of_kind": {k: sorted(v) for k, v in FIELDS_OF_KIND.items()},
         },
-        status_code=422 if errors else 200,
+        status_code=status or (422 if errors else 200),
     )
 
 
@@ -442,63 +579,175 @@ def _parse_number(raw: str, kind: type, what: str, errors: dict[str, str], field
         return None
 
 
-@router.post("/studies/new", response_class=RedirectResponse, include_in_schema=False)
-def new_study(
-    request: Request,
-    db: DbDep,
-    user: UserDep,
-    name: str = Form(""),
-    kind: str = Form(""),
-    r_div: str = Form("0.5"),
-    order_design: str = Form("williams"),
-    master_seed: str = Form("0"),
-    natural_trials: str = Form("1"),
-    natural_model: str = Form(""),
-    guided_model: str = Form(""),
-) -> Response:
-    """The form's fields arrive as text and are checked here, so a wrong one comes back next to
-    its field with every value kept (not as a page of validation errors)."""
-    values = {
-        "name": name, "kind": kind, "r_div": r_div, "order_design": order_design,
-        "master_seed": master_seed, "natural_trials": natural_trials,
-        "natural_model": natural_model, "guided_model": guided_model,
-    }  # fmt: skip
-    errors: dict[str, str] = {}
-    if not name.strip():
+async def _form_values(request: Request) -> dict[str, Any]:
+    form = await request.form()
+    values: dict[str, Any] = {}
+    for key, default in NEW_STUDY_DEFAULTS.items():
+        if isinstance(default, list):
+            values[key] = [str(v) for v in form.getlist(key)]
+        else:
+            got = form.get(key)
+            values[key] = got if isinstance(got, str) else ("" if key in ANCHOR_FIELDS else default)
+    return values
+
+
+def _design_from_form(
+    values: dict[str, Any], errors: dict[str, str], base: StudyConfig | None = None
+) -> StudyConfig | None:
+    """The form's design as a StudyConfig over ``base`` (an edited study's own: what the form
+    does not show stays as it was), or None with ``errors`` filled in by field."""
+    kind = values["kind"]
+    if kind not in FIELDS_OF_KIND:
+        errors["kind"] = "Choose one of the templates."
+        return None
+    mine = FIELDS_OF_KIND[kind]
+    if not values["name"].strip():
         errors["name"] = "Give the study a name."
-    r = _parse_number(r_div, float, "a number", errors, "r_div")
-    seed = _parse_number(master_seed, int, "a whole number", errors, "master_seed")
+    update: dict[str, Any] = {
+        "order_design": values["order_design"],
+        "questionnaires": values["questionnaires"],
+        "consent_text": values["consent_text"].strip(),
+    }
+    seed = _parse_number(values["master_seed"], int, "a whole number", errors, "master_seed")
     if seed is not None and seed < 0:
         errors["master_seed"] = "The seed must be 0 or more."
-    trials = _parse_number(natural_trials, int, "a whole number", errors, "natural_trials")
+    update["master_seed"] = seed
+    for field, parse, what in (
+        ("r_div", float, "a number"),
+        ("natural_trials", int, "a whole number"),
+        ("evaluation_trials", int, "a whole number"),
+    ):
+        if field in mine:
+            update[field] = _parse_number(values[field], parse, what, errors, field)
+    if "rating_question" in mine:
+        update["rating_question"] = values["rating_question"]
+        labels = [values[f].strip() for f in ANCHOR_FIELDS]
+        for f, label in zip(ANCHOR_FIELDS, labels, strict=True):
+            if not label:
+                errors[f] = "Give this point of the scale a label."
+        update["rating_anchors"] = labels
     picked: dict[str, int] = {}
-    for ds, raw in (("natural", natural_model), ("guided", guided_model)):
-        if raw.strip():
-            mid = _parse_number(raw, int, "a model id", errors, f"{ds}_model")
-            if mid:
-                picked[ds] = mid
+    if "natural_model" in mine:
+        for slot in runner.POLICY_SLOTS:
+            raw = values[f"{slot}_model"]
+            if raw.strip():
+                mid = _parse_number(raw, int, "a model id", errors, f"{slot}_model")
+                if mid is not None:
+                    picked[slot] = mid
+    update["models"] = picked
     if errors:
-        return _study_form(request, db, user, values, errors)
+        return None
+    fields = {**(base or StudyConfig()).model_dump(), **update}
     try:
-        cfg = StudyConfig(
-            r_div=r,
-            order_design=order_design,  # type: ignore[arg-type]
-            master_seed=seed,
-            natural_trials=trials,
-            models=picked,
-        )
-        sid = runner.create_study(db, name, kind, cfg, user.username, owner_id=user.id)
+        return StudyConfig.model_validate(fields)
     except ValidationError as e:
         for err in e.errors():
-            field = str(err["loc"][0]) if err.get("loc") else "name"
+            loc = str(err["loc"][0]) if err.get("loc") else "name"
+            field = CONFIG_FIELD.get(loc, loc)
             field = field if field in NEW_STUDY_DEFAULTS else "name"
             errors.setdefault(field, str(err.get("msg", "not valid")).removeprefix("Value error, "))
+        return None
+
+
+def _refused_fields(e: runner.DesignInvalid, errors: dict[str, str]) -> None:
+    for field, message in e.fields.items():
+        errors[field if field in NEW_STUDY_DEFAULTS else "kind"] = message
+
+
+@router.post("/studies/new", response_class=RedirectResponse, include_in_schema=False)
+async def new_study(request: Request, db: DbDep, user: UserDep) -> Response:
+    """The form's fields arrive as text and are checked here, so a wrong one comes back next to
+    its field with every value kept (not as a page of validation errors). The template's
+    protocol is checked before saving: an evaluation study needs both its BC models."""
+    values = await _form_values(request)
+    errors: dict[str, str] = {}
+    cfg = _design_from_form(values, errors)
+    if cfg is None:
         return _study_form(request, db, user, values, errors)
-    except ValueError as e:
-        where = "kind" if "kind" in str(e) or "template" in str(e) else "name"
-        errors[where] = str(e).splitlines()[0]
+    try:
+        sid = await run_in_threadpool(
+            runner.create_study, db, values["name"].strip(), values["kind"], cfg,
+            user.username, user.id, True,
+        )  # fmt: skip
+    except runner.DesignInvalid as e:
+        _refused_fields(e, errors)
         return _study_form(request, db, user, values, errors)
     return RedirectResponse(f"/studies/{sid}", status_code=303)
+
+
+def _frozen_page(request: Request, user: UserDep, study: dict[str, Any]) -> HTMLResponse:
+    return templates.TemplateResponse(
+        request, "study_frozen.html", {"study": study, "csrf": user.csrf}
+    )
+
+
+@router.get("/studies/{study_id}/edit", response_class=HTMLResponse, include_in_schema=False)
+def edit_study_form(request: Request, study_id: int, db: DbDep, user: UserDep) -> HTMLResponse:
+    """The new-study form prefilled with the design, while no session has started; after,
+    a page that says the design is frozen and offers a clone instead."""
+    access.require(db, user, study_id, "owner")
+    study = runner.design(db, study_id)
+    if study["frozen"]:
+        return _frozen_page(request, user, study)
+    problems = {"design": " ".join(study["problems"])} if study["problems"] else {}
+    return _study_form(request, db, user, _values_of(study), problems, study=study, status=200)
+
+
+@router.post("/studies/{study_id}/edit", response_class=RedirectResponse, include_in_schema=False)
+async def edit_study(request: Request, study_id: int, db: DbDep, user: UserDep) -> Response:
+    await run_in_threadpool(access.require, db, user, study_id, "owner")
+    study = await run_in_threadpool(runner.design, db, study_id)
+    if study["frozen"]:
+        page = _frozen_page(request, user, study)
+        page.status_code = 409
+        return page
+    values = await _form_values(request)
+    errors: dict[str, str] = {}
+    cfg = _design_from_form(values, errors, StudyConfig.model_validate(study["config"]))
+    if cfg is None:
+        return _study_form(request, db, user, values, errors, study=study)
+    try:
+        await run_in_threadpool(
+            lambda: runner.update_design(
+                db, study_id, user.username, name=values["name"].strip(), kind=values["kind"],
+                config=cfg, complete=True,
+            )
+        )  # fmt: skip
+    except runner.DesignInvalid as e:
+        _refused_fields(e, errors)
+        return _study_form(request, db, user, values, errors, study=study)
+    except Conflict:
+        # A session started between the page's load and this save.
+        page = _frozen_page(request, user, await run_in_threadpool(runner.design, db, study_id))
+        page.status_code = 409
+        return page
+    return RedirectResponse(f"/studies/{study_id}", status_code=303)
+
+
+@router.post("/studies/{study_id}/clone", response_class=RedirectResponse, include_in_schema=False)
+def clone_study_form(study_id: int, db: DbDep, user: UserDep) -> RedirectResponse:
+    access.require(db, user, study_id, "viewer")
+    new_id = runner.clone_study(db, study_id, user.username, owner_id=user.id)
+    # To the copy's design: a clone is made to be changed.
+    return RedirectResponse(f"/studies/{new_id}/edit", status_code=303)
+
+
+@router.post(
+    "/studies/{study_id}/archive", response_class=RedirectResponse, include_in_schema=False
+)
+def archive_study_form(study_id: int, db: DbDep, user: UserDep) -> RedirectResponse:
+    access.require(db, user, study_id, "owner")
+    runner.set_archived(db, study_id, True, user.username)
+    return RedirectResponse(f"/studies/{study_id}", status_code=303)
+
+
+@router.post(
+    "/studies/{study_id}/unarchive", response_class=RedirectResponse, include_in_schema=False
+)
+def unarchive_study_form(study_id: int, db: DbDep, user: UserDep) -> RedirectResponse:
+    access.require(db, user, study_id, "owner")
+    runner.set_archived(db, study_id, False, user.username)
+    return RedirectResponse(f"/studies/{study_id}", status_code=303)
 
 
 @router.post(
@@ -527,5 +776,5 @@ def session_page(request: Request, session_id: int, db: DbDep, user: UserDep) ->
     access.require_session(db, user, session_id, "viewer")
     view = runner.session_view(db, session_id)
     return templates.TemplateResponse(
-        request, "session.html", {"v": view, "consent_version": runner.CONSENT_VERSION}
+        request, "session.html", {"v": view, "consent_version": view["consent_version"]}
     )

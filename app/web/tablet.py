@@ -79,6 +79,8 @@ class TabletState(BaseModel):
     instruction: str | None = None
     # The session is over: the tablet shows its closing screen.
     finished: bool = False
+    # Before consent: the study's consent text, for the participant to read.
+    consent: str | None = None
 
 
 class TabletAnswer(BaseModel):

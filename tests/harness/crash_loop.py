@@ -552,9 +552,19 @@ class ExperimenterBot(threading.Thread):
                     "config": self.study_config,
                 },
             )
-            if r is None or r.status_code != 201:
+            if r is not None and r.status_code == 422 and "already exists" in r.text:
+                # Created before a crash cut the answer off: names are unique, so find it.
+                listed = self._call("GET", "/api/studies")
+                if listed is None or listed.status_code != 200:
+                    return False
+                found = [st["id"] for st in listed.json() if st["name"] == self.study_name]
+                if not found:
+                    return False
+                self.study_id = found[0]
+            elif r is None or r.status_code != 201:
                 return False
-            self.study_id = r.json()["id"]
+            else:
+                self.study_id = r.json()["id"]
             with self.ledger.lock:
                 self.ledger.studies.append(self.study_id)
         r = self._call("POST", f"/api/studies/{self.study_id}/participants", json={})

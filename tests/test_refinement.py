@@ -1,0 +1,416 @@
+"""RBF-aware refinement (issue #16, item 3): a BC policy refined toward the Wizard-of-Oz robot's
+screened RBFs by a run-time time-scaling of its reach (``time_scale``) or by weighting its
+demonstrations by their RBF distance to the target (``weighting``).
+
+The parent is a natural BC model trained for a few epochs on the published HBF study: enough to
+reach toward the person in the simulator (its screened RBF-2 is defined on most streams), and a
+few seconds to train. Targets are *planted* (a fraction of the parent's own screened reach
+velocity), so the test knows which way and how far the refinement must move.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sqlalchemy import func, select
+
+from app.bc.refine import (
+    REACH_TIME_SCALE,
+    RUN_TIME,
+    ReachTimeScale,
+    apply_reach_time_scale,
+    reach_time_scale,
+)
+from app.controller.modes import make_mode
+from app.controller.screening import replay_policy
+from app.domain.robots import pepper as kin
+from app.domain.tasks import FISTBUMP
+from app.services import bc_jobs, refinement, screening
+from app.services.analyses import AnalysisSettings
+from app.services.errors import Invalid
+from app.storage.db import Database
+from app.storage.models import BCModel, Episode, Study
+from tests.conftest import (
+    CHROMIUM,
+    CHROMIUM_ARGS,
+    ROOT,
+    TEST_PASSWORD,
+    start_controller,
+    start_server,
+)
+from tests.test_screening import planted_map, planted_policy, register
+
+EVALUATION = 3  # the published evaluation study
+HBF = 1  # the published HBF collection study
+RBF_IDS = [f.id for f in FISTBUMP.rbfs]
+EPOCHS = 20  # enough for the policy to reach in the simulator; seconds to train
+PLANTED_FRACTION = 0.6  # the planted target: 60 % of the parent's own screened reach velocity
+SETTINGS = AnalysisSettings()
+
+
+def counts(db: Database) -> tuple[int, int, int]:
+    with db.read() as s:
+        return (
+            int(s.scalar(select(func.count(BCModel.id))) or 0),
+            int(s.scalar(select(func.count(Study.id))) or 0),
+            int(s.scalar(select(func.count(Episode.id))) or 0),
+        )
+
+
+@pytest.fixture(scope="module")
+def db(module_imported_db):
+    return module_imported_db
+
+
+@pytest.fixture(scope="module")
+def parent(db, tmp_path_factory) -> int:
+    out = tmp_path_factory.mktemp("models")
+    return bc_jobs.train_and_store(db, HBF, ["natural"], [0], epochs=EPOCHS, out_dir=out)[0]
+
+
+@pytest.fixture(scope="module")
+def streams(db):
+    return screening.human_streams(db, EVALUATION)[2]
+
+
+@pytest.fixture(scope="module")
+def before(db, parent, streams) -> dict:
+    policy = bc_jobs.load_model(db, parent)
+    return refinement.simulated_values(policy, streams, "fistbump", RBF_IDS, SETTINGS)
+
+
+def _mean_change(a: dict, b: dict) -> tuple[float, int]:
+    d = [b[w] - a[w] for w in a if a[w] is not None and b.get(w) is not None]
+    return float(np.mean(d)), len(d)
+
+
+# -- the run-time time-scale -------------------------------------------------------------------
+
+
+def test_scale_one_is_the_unrefined_policy(db, parent, streams):
+    """s = 1 commands μ itself at every step: the live loop's run is the parent's, exactly."""
+    policy = bc_jobs.load_model(db, parent)
+    mus = np.random.default_rng(0).uniform(-0.5, 0.5, (40, 6)) + kin.HOME_POSE
+    np.testing.assert_array_equal(apply_reach_time_scale(mus, 1.0), mus)
+    obs = streams[0].arrays["observation"]
+    a = replay_policy(policy, obs).arrays()
+    b = replay_policy(refinement._with_run_time(policy, 1.0), obs).arrays()
+    np.testing.assert_array_equal(a["command"], b["command"])
+
+
+def test_a_slowed_reach_takes_longer_and_arrives_at_the_same_hold():
+    """A jump from rest to a reach pose held still: with s the commanded hand covers the same
+    path in about 1/s as many steps, then sits exactly on the policy's hold."""
+    reach = kin.HOME_POSE + np.array([-1.0, 0.0, 0.0, -0.3, 0.0, 0.0])
+    mus = np.vstack([reach] * 20)
+    for s in (0.5, 0.25):
+        cmd = apply_reach_time_scale(mus, s)
+        d = np.linalg.norm(kin.hand_pose(cmd)[0] - kin.hand_pose(kin.HOME_POSE)[0], axis=1)
+        far = np.linalg.norm(kin.hand_pose(reach)[0] - kin.hand_pose(kin.HOME_POSE)[0])
+        arrive = int(np.argmax(d >= far - 1e-9))
+        assert arrive == round(1 / s) - 1  # step 0 is already s of the way
+        assert np.all(np.diff(d[: arrive + 1]) > 0)  # a steady reach, no jump
+        np.testing.assert_allclose(cmd[arrive:], mus[arrive:])
+
+
+def test_bad_scales_are_refused():
+    for bad in (0.0, -0.5, 1.5):
+        with pytest.raises(ValueError, match="reach_time_scale"):
+            ReachTimeScale(bad)
+        with pytest.raises(ValueError, match="reach_time_scale"):
+            reach_time_scale({RUN_TIME: {REACH_TIME_SCALE: bad}})
+    assert reach_time_scale({}) is None
+
+
+@pytest.mark.slow
+def test_time_scaling_toward_a_planted_target_moves_rbf2(db, parent, streams, before):
+    """Target: 60 % of the parent's own screened RBF-2 per participant. Calibrated on half the
+    participants, the refined policy's RBF-2 moves down by at least half the planted change on
+    the mean, and its held-out gap is smaller than the parent's.
+
+    What else moves, and why: the position and orientation RBFs (RBF-3 hold offset, RBF-4 hip
+    movement, RBF-5 fist orientation) come from the hold, which the time-scale plays back at
+    the policy's own pose, so their mean changes stay within 2 cm / 0.03 rad / 0.05 rad. The
+    timing RBFs do move: a slower reach arrives later, and when the policy's hold is shorter
+    than the extra steps its withdraw starts later too (RBF-6); they are not asserted."""
+    policy = bc_jobs.load_model(db, parent)
+    target = {w: None if v is None else PLANTED_FRACTION * v for w, v in before["RBF-2"].items()}
+    calib, held = refinement.split_participants(list(target))
+    assert set(calib).isdisjoint(held) and len(calib) == len(held) == 8
+    cal = refinement.calibrate_time_scale(policy, streams, "fistbump", target, calib, SETTINGS)
+    s = cal["reach_time_scale"]
+    assert 0 < s < 1 and abs(cal["calibration_gap"]) < abs(cal["tried"][0]["gap"])
+    refined = refinement._with_run_time(policy, s)
+    after = refinement.simulated_values(refined, streams, "fistbump", RBF_IDS, SETTINGS)
+    change, n = _mean_change(before["RBF-2"], after["RBF-2"])
+    planted = float(np.mean([v * (PLANTED_FRACTION - 1) for v in before["RBF-2"].values() if v]))
+    assert n >= 12 and change < planted / 2 < 0
+    gap_before = refinement._gap(before["RBF-2"], target, held)
+    gap_after = refinement._gap(after["RBF-2"], target, held)
+    assert abs(gap_after) < abs(gap_before)
+    for rid, tol in (("RBF-3", 0.02), ("RBF-4", 0.03), ("RBF-5", 0.05)):
+        c, _ = _mean_change(before[rid], after[rid])
+        assert abs(c) < tol, (rid, c)
+
+
+@pytest.fixture(scope="module")
+def time_scaled(db, parent) -> dict:
+    return refinement.refine(db, parent, EVALUATION, "time_scale", ["RBF-2"], actor="test")
+
+
+def test_a_refined_model_is_a_model_like_the_others(db, parent, time_scaled):
+    """File + row + card (parent, method, parameters, target); the file's metadata carries the
+    run-time parameter; a screening of parent and refined model is stored."""
+    mid = time_scaled["model_id"]
+    with db.read() as s:
+        row, p = s.get(BCModel, mid), s.get(BCModel, parent)
+        card = row.hyperparameters["refinement"]
+        assert row.study_id == p.study_id and row.dataset == p.dataset and row.seed == p.seed
+    assert card["parent_model_id"] == parent and card["method"] == "time_scale"
+    assert card["target"]["rbfs"] == ["RBF-2"] and card["target"]["study_id"] == EVALUATION
+    assert card["target"]["condition"] == "wizard_of_oz"
+    s_ = card["parameters"]["reach_time_scale"]
+    assert s_ == time_scaled["parameters"]["reach_time_scale"]
+    loaded = bc_jobs.load_model(db, mid)  # checks the file against its sha256
+    assert reach_time_scale(loaded.metadata) == s_
+    assert loaded.metadata["refinement"]["parent_model_id"] == parent
+    assert Path(row.path).is_file()
+    for key in ("rbf_gap_before", "rbf_gap_after"):
+        assert set(time_scaled[key]) == set(RBF_IDS)
+    assert time_scaled["e_imit_before"] > 0 and time_scaled["e_imit_after"] > 0
+    assert time_scaled["train_seconds"] > 0
+    profile = screening.get_profile(db, time_scaled["screening_id"])
+    assert [m["id"] for m in profile["models"]] == [parent, mid]
+    # The gap reported is the stored profile's: policy minus Wizard-of-Oz, over participants.
+    assert time_scaled["rbf_gap_after"]["RBF-2"] == pytest.approx(
+        profile["rbf"]["RBF-2"]["models"][str(mid)]["gap_mean"]
+    )
+
+
+def test_a_refined_model_loads_and_runs_in_the_live_loop(db, time_scaled, streams):
+    """The controller's mode for ``bc:ID`` (the loader as the controller calls it) applies the
+    refined model's time-scale: its commands are the parent's μ played back by
+    ReachTimeScale, after the rest pose while the state window fills."""
+    mid = time_scaled["model_id"]
+    mode = make_mode(f"bc:{mid}", policy_loader=lambda i: bc_jobs.load_model(db, i))
+    s = time_scaled["parameters"]["reach_time_scale"]
+    assert mode.info()["reach_time_scale"] == s
+    obs = streams[1].arrays["observation"]
+    policy = bc_jobs.load_model(db, mid)
+    window = policy.state_window()
+    mus = []
+    for k, pose in enumerate(obs):
+        state = window.push(pose)
+        got = mode.command(pose, None, None)
+        if k < window.window - 1:
+            np.testing.assert_array_equal(got, kin.HOME_POSE)
+        else:
+            mus.append(policy.act(state))
+    mode.reset()
+    want = apply_reach_time_scale(np.asarray(mus), s)
+    got = [mode.command(p, None, None) for p in obs][window.window - 1 :]
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    # The live loop with a FakeClock (what screening runs) executes them, clamped.
+    run = replay_policy(policy, obs, model_id=mid)
+    assert run.result.mode_info["reach_time_scale"] == s
+    assert len(run.rows) == len(obs)
+
+
+def test_a_refined_model_can_run_in_an_evaluation_study(db, time_scaled):
+    """A time-scaled model keeps its parent's dataset, so it fills that policy slot of an
+    evaluation study's design (the parent here is natural BC)."""
+    from app.domain.study import StudyConfig
+    from app.services.runner import design_problems
+
+    with db.read() as s:
+        assert s.get(BCModel, time_scaled["model_id"]).dataset == "natural"
+        ok = StudyConfig(models={"natural": time_scaled["model_id"]})
+        assert design_problems(s, "evaluation", ok, complete=False) == {}
+        wrong = StudyConfig(models={"guided": time_scaled["model_id"]})
+        assert (
+            "natural demonstrations"
+            in design_problems(s, "evaluation", wrong, False)["guided_model"]
+        )
+
+
+def test_the_bc_page_says_how_a_model_was_refined(db, parent, time_scaled, client_for):
+    """The refined model's card on /bc names its parent, method, target and parameter."""
+    mid = time_scaled["model_id"]
+    page = client_for(db).get("/bc")
+    assert page.status_code == 200
+    card = page.text.split(f'id="model-{mid}"')[1].split("</article>")[0]
+    assert f"<b>Refined</b> from model #{parent} by time-scale toward the Wizard-of-Oz" in card
+    assert "RBF-2 in Fist-bump BC evaluation (published):" in card
+    s = time_scaled["parameters"]["reach_time_scale"]
+    assert f"reach played back at {s:.3f}× speed" in card
+    parent_card = page.text.split(f'id="model-{parent}"')[1].split("</article>")[0]
+    assert "Refined" not in parent_card
+
+
+@pytest.mark.slow
+def test_refinement_is_deterministic(db, parent, time_scaled):
+    again = refinement.refine(db, parent, EVALUATION, "time_scale", ["RBF-2"], actor="test")
+    assert again["model_id"] != time_scaled["model_id"]
+    for key in ("parameters", "rbf_gap_before", "rbf_gap_after", "e_imit_after"):
+        assert again[key] == time_scaled[key], key
+
+
+# -- demonstration weighting -------------------------------------------------------------------
+
+
+def test_the_weighting_kernel():
+    """w = exp(−½ z²), z the distance to the target in SDs of the demonstrations; 0 where the
+    RBF is undefined."""
+    demos = [{"RBF-2": v} for v in (1.0, 2.0, 3.0, None)]
+    w = refinement.demonstration_weights(demos, {"RBF-2": 2.0})
+    np.testing.assert_allclose(w, [np.exp(-0.5), 1.0, np.exp(-0.5), 0.0])
+    with pytest.raises(Invalid, match="does not vary"):
+        refinement.demonstration_weights([{"RBF-2": 1.0}] * 3, {"RBF-2": 1.0})
+
+
+@pytest.mark.slow
+def test_weighting_retrains_on_demonstrations_near_the_target(db, parent):
+    """A retrained model whose card lists each demonstration's RBF-2 and weight; the closest
+    demonstration weighs most; two runs give the same weights (same seed, same draws)."""
+    out = refinement.refine(db, parent, EVALUATION, "weighting", ["RBF-2"], actor="test")
+    with db.read() as s:
+        row = s.get(BCModel, out["model_id"])
+        card = row.hyperparameters["refinement"]
+        assert row.dataset == "selection" and len(row.loss_curve) == EPOCHS
+    demos = card["weights"]["per_demonstration"]
+    target = card["target"]["values"]["RBF-2"]
+    defined = [d for d in demos if d["RBF-2"] is not None]
+    closest = min(defined, key=lambda d: abs(d["RBF-2"] - target))
+    assert closest["weight"] == max(d["weight"] for d in demos)
+    assert 1 < card["weights"]["effective_n"] <= len(demos)
+    assert out["train_seconds"] > 0 and out["e_imit_after"] > 0
+    again = refinement.refine(db, parent, EVALUATION, "weighting", ["RBF-2"], actor="test")
+    with db.read() as s:
+        row2 = s.get(BCModel, again["model_id"])
+        assert row2.dataset_snapshot == row.dataset_snapshot
+        assert row2.loss_curve == row.loss_curve
+    assert again["rbf_gap_after"] == out["rbf_gap_after"]
+
+
+# -- bad input: exit 2, one line, nothing stored -----------------------------------------------
+
+
+@pytest.fixture
+def cli_env(db, monkeypatch):
+    from app.config import get_settings
+
+    monkeypatch.setenv("APP_DATABASE_URL", db.url)
+    get_settings.cache_clear()
+    yield
+    get_settings.cache_clear()
+
+
+def test_bad_input_is_refused_and_nothing_is_stored(db, parent, tmp_path, capsys, cli_env):
+    from app import cli
+
+    other_joints = register(
+        db,
+        planted_policy(
+            *planted_map(), joint_names=tuple(f"L{n[1:]}" for n in FISTBUMP.joint_names)
+        ),
+        tmp_path,
+    )
+    with db.write() as s:
+        other = Study(name="a handshake study", kind="hbf_collection", task="handshake", config={})
+        empty = Study(name="no streams yet", kind="evaluation", config={})
+        s.add_all([other, empty])
+        s.flush()
+        other_id, empty_id = other.id, empty.id
+    other_task = register(db, planted_policy(*planted_map()), tmp_path, study_id=other_id)
+    before = counts(db)
+    m, ev = str(parent), str(EVALUATION)
+    cases = [
+        ((m, "--method", "time_scale", "--against", str(empty_id)), "no human streams"),
+        ((str(other_joints), "--method", "weighting", "--against", ev), "drives the joints L"),
+        ((str(other_task), "--method", "time_scale", "--against", ev), "trained for the task"),
+        ((m, "--method", "time_scale", "--against", ev, "--rbf", "RBF-9"), "does not define RBF-9"),
+        ((m, "--method", "weighting", "--against", ev, "--rbf", "HBF-1"), "does not define HBF-1"),
+        ((m, "--method", "time_scale", "--against", ev, "--rbf", "RBF-3"), "RBF-2 (reach"),
+        ((m, "--method", "faster", "--against", ev), "unknown method 'faster'"),
+        (("999999", "--method", "time_scale", "--against", ev), "model 999999 not found"),
+        ((m, "--method", "time_scale", "--against", "x"), "are ids"),
+        ((m, "--method", "time_scale", "--against", ev, "--influential-from", ev), "not an RBF"),
+    ]
+    for argv, message in cases:
+        rc = cli.main(["refine", *argv])
+        err = capsys.readouterr().err.strip()
+        assert rc == 2, argv
+        assert message in err and err.startswith("error:") and "\n" not in err, err
+    assert counts(db) == before
+
+
+@pytest.mark.slow
+def test_the_cli_prints_the_comparison(db, parent, capsys, cli_env, tmp_path):
+    from app import cli
+
+    before = counts(db)
+    out_json = tmp_path / "refine.json"
+    argv = ["refine", str(parent), "--method", "time_scale", "--against", str(EVALUATION)]
+    assert cli.main([*argv, "--json", str(out_json)]) == 0
+    out = capsys.readouterr().out
+    assert "refined by time_scale toward RBF-2" in out
+    for rid in RBF_IDS:
+        assert f"\n{rid} " in out
+    assert "e_imit" in out and out_json.is_file()
+    after = counts(db)
+    assert after[0] == before[0] + 1 and after[1] == before[1] + 1  # a model, a screening
+
+
+# -- the BC page in Chromium (desktop) -----------------------------------------------------------
+
+USERNAME = "refinement-experimenter"
+DESKTOP = {"width": 1280, "height": 900}
+
+
+@pytest.fixture(scope="module")
+def stack(db, time_scaled, tmp_path_factory) -> Iterator[str]:
+    from app.web.auth import create_user
+
+    create_user(db, USERNAME, TEST_PASSWORD, "experimenter", actor="test")
+    with (
+        start_controller(db.url) as ctl,
+        start_server(db.url, ctl, tmp_path_factory.mktemp("refinement") / "var") as base,
+    ):
+        yield base
+
+
+@pytest.mark.browser
+def test_the_refined_models_card_in_chromium(stack, time_scaled, parent):
+    sync_api = pytest.importorskip("playwright.sync_api")
+    if not CHROMIUM.exists():
+        pytest.skip(f"Chromium not installed at {CHROMIUM} (set APP_TEST_CHROMIUM)")
+    mid = time_scaled["model_id"]
+    with sync_api.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+        try:
+            pg = b.new_context(viewport=DESKTOP).new_page()
+            errors: list[str] = []
+            pg.on("pageerror", lambda e: errors.append(str(e)))
+            pg.goto(stack + "/login")
+            pg.get_by_label("Username").fill(USERNAME)
+            pg.get_by_label("Password").fill(TEST_PASSWORD)
+            pg.get_by_role("button", name="Log in").click()
+            sync_api.expect(pg).to_have_url(stack + "/")
+            pg.goto(stack + "/bc")
+            card = pg.locator(f"#model-{mid}")
+            line = card.locator(".model-refinement")
+            sync_api.expect(line).to_be_visible()
+            sync_api.expect(line).to_contain_text(f"Refined from model #{parent} by time-scale")
+            sync_api.expect(line).to_contain_text("Wizard-of-Oz robot's RBF-2")
+            sync_api.expect(pg.locator(f"#model-{parent} .model-refinement")).to_have_count(0)
+            line.scroll_into_view_if_needed()
+            (ROOT / "test-artifacts").mkdir(exist_ok=True)
+            card.screenshot(path=str(ROOT / "test-artifacts" / "refinement-card.png"))
+            width = pg.evaluate("document.documentElement.scrollWidth")
+            assert width <= DESKTOP["width"], "the BC page scrolls sideways at 1280 px"
+            assert errors == []
+        finally:
+            b.close()
