@@ -18,8 +18,6 @@ from sqlalchemy import func, select
 
 from app.storage.models import Episode, Rating
 from tests.conftest import (
-    CHROMIUM,
-    CHROMIUM_ARGS,
     ROOT,
     TEST_PASSWORD,
     start_controller,
@@ -59,12 +57,10 @@ def stack(module_imported_db, tmp_path_factory) -> Iterator[str]:
 
 @pytest.fixture(scope="module")
 def browser():
-    if not CHROMIUM.exists():
-        pytest.skip(f"Chromium not installed at {CHROMIUM} (set APP_TEST_CHROMIUM)")
-    with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+    from tests.harness.browser import chromium
+
+    with chromium() as b:
         yield b
-        b.close()
 
 
 def _collect_errors(page, into: list[str]) -> None:

@@ -30,13 +30,12 @@ from sqlalchemy import select
 from app.storage.db import Database
 from app.storage.models import AuditEvent, Study, User
 from tests.conftest import (
-    CHROMIUM,
-    CHROMIUM_ARGS,
     ROOT,
     TEST_PASSWORD,
     start_controller,
     start_server,
 )
+from tests.harness.browser import api_client, chromium, log_in, logged_in_page
 
 ADMIN, EXPERIMENTER = "acc-admin", "acc-experimenter"
 DESKTOP = {"width": 1280, "height": 900}
@@ -74,33 +73,12 @@ def stack(imported_sqlite_template, tmp_path_factory) -> Iterator[Stack]:
 
 @pytest.fixture(scope="module")
 def browser(stack):
-    sync_api = pytest.importorskip("playwright.sync_api")
-    if not CHROMIUM.exists():
-        pytest.skip(f"Chromium not installed at {CHROMIUM} (set APP_TEST_CHROMIUM)")
-    with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+    with chromium() as b:
         yield b
-        b.close()
 
 
-def _log_in(page, base: str, username: str, password: str = TEST_PASSWORD) -> None:
-    page.goto(base + "/login")
-    page.get_by_label("Username").fill(username)
-    page.get_by_label("Password").fill(password)
-    page.get_by_role("button", name="Log in").click()
-
-
-@contextlib.contextmanager
-def _page_as(browser, stack: Stack, username: str) -> Iterator[Any]:
-    ctx = browser.new_context(viewport=DESKTOP)
-    pg = ctx.new_page()
-    errors: list[str] = []
-    pg.on("pageerror", lambda e: errors.append(str(e)))
-    _log_in(pg, stack.base, username)
-    _expect()(pg).to_have_url(stack.base + "/")
-    yield pg
-    ctx.close()
-    assert errors == []
+def _page_as(browser, stack: Stack, username: str) -> contextlib.AbstractContextManager[Any]:
+    return logged_in_page(browser, stack.base, username, DESKTOP)
 
 
 @pytest.fixture
@@ -119,15 +97,10 @@ def _expect():
     return pytest.importorskip("playwright.sync_api").expect
 
 
-@contextlib.contextmanager
-def _api(base: str, username: str = EXPERIMENTER) -> Iterator[httpx.Client]:
-    with httpx.Client(base_url=base, timeout=30) as c:
-        token = c.get("/login").text.split('name="login_csrf" value="')[1].split('"')[0]
-        c.post(
-            "/login", data={"username": username, "password": TEST_PASSWORD, "login_csrf": token}
-        )
-        c.headers["X-CSRF-Token"] = c.cookies["csrf_token"]
-        yield c
+def _api(
+    base: str, username: str = EXPERIMENTER
+) -> contextlib.AbstractContextManager[httpx.Client]:
+    return api_client(base, username)
 
 
 def _shot(page, name: str) -> None:
@@ -251,9 +224,9 @@ def test_password_change_with_field_errors_then_success(browser, stack):
         expect(pg.locator("#audit tbody tr").first).to_contain_text(name)
     ctx = browser.new_context(viewport=DESKTOP)
     pg = ctx.new_page()
-    _log_in(pg, stack.base, name, TEST_PASSWORD)
+    log_in(pg, stack.base, name, TEST_PASSWORD)
     expect(pg.get_by_text("wrong username or password")).to_be_visible()
-    _log_in(pg, stack.base, name, new_password)
+    log_in(pg, stack.base, name, new_password)
     expect(pg).to_have_url(stack.base + "/")
     ctx.close()
 

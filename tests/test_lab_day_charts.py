@@ -26,15 +26,13 @@ from app.storage.models import Episode, Participant, Rating, Section, Step, Stud
 from app.web import svg
 from app.web.results import MIN_PAIRS, paired_gate
 from tests.conftest import (
-    CHROMIUM,
-    CHROMIUM_ARGS,
     ROOT,
-    TEST_PASSWORD,
     _copy_of,
     make_trial,
     start_controller,
     start_server,
 )
+from tests.harness.browser import api_client, chromium, logged_in_page
 from tests.harness.episodes import make_episode
 from tests.harness.members import add_member, own_copy_of_published
 
@@ -199,30 +197,14 @@ def stack(charts_db, tmp_path_factory) -> Iterator[str]:
 
 @pytest.fixture(scope="module")
 def browser(stack):
-    sync_api = pytest.importorskip("playwright.sync_api")
-    if not CHROMIUM.exists():
-        pytest.skip(f"Chromium not installed at {CHROMIUM} (set APP_TEST_CHROMIUM)")
-    with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+    with chromium() as b:
         yield b
-        b.close()
 
 
 @pytest.fixture
 def page(stack, browser):
-    expect = pytest.importorskip("playwright.sync_api").expect
-    ctx = browser.new_context(viewport=DESKTOP)
-    pg = ctx.new_page()
-    errors: list[str] = []
-    pg.on("pageerror", lambda e: errors.append(str(e)))
-    pg.goto(stack + "/login")
-    pg.get_by_label("Username").fill(USERNAME)
-    pg.get_by_label("Password").fill(TEST_PASSWORD)
-    pg.get_by_role("button", name="Log in").click()
-    expect(pg).to_have_url(stack + "/")
-    yield pg
-    ctx.close()
-    assert errors == []
+    with logged_in_page(browser, stack, USERNAME, DESKTOP) as pg:
+        yield pg
 
 
 def _expect():
@@ -239,15 +221,8 @@ def _study_id(db, kind: str) -> int:
     return sid
 
 
-@contextlib.contextmanager
-def _api(base: str) -> Iterator[httpx.Client]:
-    with httpx.Client(base_url=base, timeout=30) as c:
-        token = c.get("/login").text.split('name="login_csrf" value="')[1].split('"')[0]
-        c.post(
-            "/login", data={"username": USERNAME, "password": TEST_PASSWORD, "login_csrf": token}
-        )
-        c.headers["X-CSRF-Token"] = c.cookies["csrf_token"]
-        yield c
+def _api(base: str) -> contextlib.AbstractContextManager[httpx.Client]:
+    return api_client(base, USERNAME)
 
 
 def _shot(page, name: str) -> None:

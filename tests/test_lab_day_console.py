@@ -22,17 +22,15 @@ from sqlalchemy import select
 
 from app.storage.models import BCModel, Job, Study
 from tests.conftest import (
-    CHROMIUM,
-    CHROMIUM_ARGS,
     ROOT,
     TEST_PASSWORD,
     start_controller,
     start_server,
 )
+from tests.harness.browser import api_client, chromium, logged_in_page
 
 USERNAME = "console-experimenter"
 STEP_TIMEOUT_MS = 30_000
-DESKTOP = {"width": 1280, "height": 900}
 
 browser_test = pytest.mark.browser
 
@@ -57,46 +55,22 @@ def stack(module_imported_db, tmp_path_factory) -> Iterator[str]:
 
 @pytest.fixture(scope="module")
 def browser(stack):
-    sync_api = pytest.importorskip("playwright.sync_api")
-    if not CHROMIUM.exists():
-        pytest.skip(f"Chromium not installed at {CHROMIUM} (set APP_TEST_CHROMIUM)")
-    with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+    with chromium() as b:
         yield b
-        b.close()
 
 
 @pytest.fixture
 def page(stack, browser):
-    sync_api = pytest.importorskip("playwright.sync_api")
-    ctx = browser.new_context(viewport=DESKTOP)
-    try:
-        pg = ctx.new_page()
-        pg.script_errors = []  # type: ignore[attr-defined]
-        pg.on("pageerror", lambda e: pg.script_errors.append(str(e)))  # type: ignore[attr-defined]
-        pg.goto(stack + "/login")
-        pg.get_by_label("Username").fill(USERNAME)
-        pg.get_by_label("Password").fill(TEST_PASSWORD)
-        pg.get_by_role("button", name="Log in").click()
-        sync_api.expect(pg).to_have_url(stack + "/")
+    with logged_in_page(browser, stack, USERNAME) as pg:
         yield pg
-        assert pg.script_errors == []  # type: ignore[attr-defined]
-    finally:
-        ctx.close()
 
 
 def _expect():
     return pytest.importorskip("playwright.sync_api").expect
 
 
-@contextlib.contextmanager
-def _api_client(base: str) -> Iterator[httpx.Client]:
-    with httpx.Client(base_url=base) as c:
-        token = c.get("/login").text.split('name="login_csrf" value="')[1].split('"')[0]
-        data = {"username": USERNAME, "password": TEST_PASSWORD, "login_csrf": token}
-        c.post("/login", data=data)
-        c.headers["X-CSRF-Token"] = c.cookies["csrf_token"]
-        yield c
+def _api_client(base: str) -> contextlib.AbstractContextManager[httpx.Client]:
+    return api_client(base, USERNAME)
 
 
 def _shot(page, name: str) -> None:

@@ -29,7 +29,8 @@ from app.services.errors import Conflict
 from app.services.ratings import LIKERT_ANCHORS
 from app.storage import ledger
 from app.storage.models import AuditEvent, BCModel, Study, StudyMember, StudySession
-from tests.harness.members import TEST_PASSWORD, user_id
+from tests.harness.browser import api_client, chromium, logged_in_page
+from tests.harness.members import user_id
 
 CUSTOM_ANCHORS = ["not at all", "a little", "somewhat", "mostly", "completely"]
 CUSTOM_QUESTION = "How natural did the robot's greeting feel?"
@@ -306,46 +307,20 @@ def stack(module_imported_db, tmp_path_factory) -> Iterator[tuple[str, object]]:
 
 @pytest.fixture(scope="module")
 def browser(stack):
-    from tests.conftest import CHROMIUM, CHROMIUM_ARGS
-
-    if sync_api is None:
-        pytest.skip("playwright is not installed")
-    if not CHROMIUM.exists():
-        pytest.skip(f"Chromium not installed at {CHROMIUM} (set APP_TEST_CHROMIUM)")
-    with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+    with chromium() as b:
         yield b
-        b.close()
 
 
 @pytest.fixture
 def page(stack, browser):
     base, _ = stack
-    ctx = browser.new_context(**DESKTOP)
-    pg = ctx.new_page()
-    errors: list[str] = []
-    pg.on("pageerror", lambda e: errors.append(str(e)))
-    pg.goto(base + "/login")
-    pg.get_by_label("Username").fill(USERNAME)
-    pg.get_by_label("Password").fill(TEST_PASSWORD)
-    pg.get_by_role("button", name="Log in").click()
-    expect(pg).to_have_url(base + "/")
-    yield pg
-    ctx.close()
-    assert errors == []
+    with logged_in_page(browser, base, USERNAME, DESKTOP["viewport"]) as pg:
+        yield pg
 
 
-@contextlib.contextmanager
-def _api(base: str) -> Iterator[Any]:
+def _api(base: str) -> contextlib.AbstractContextManager[Any]:
     """An httpx client logged in as the experimenter (for setting a session up)."""
-    import httpx
-
-    with httpx.Client(base_url=base, timeout=30) as c:
-        token = c.get("/login").text.split('name="login_csrf" value="')[1].split('"')[0]
-        data = {"username": USERNAME, "password": TEST_PASSWORD, "login_csrf": token}
-        c.post("/login", data=data)
-        c.headers["X-CSRF-Token"] = c.cookies["csrf_token"]
-        yield c
+    return api_client(base, USERNAME)
 
 
 def _wait_step(c, sid: int, kinds: tuple[str, ...], timeout: float = 30) -> dict:

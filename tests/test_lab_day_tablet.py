@@ -278,16 +278,10 @@ STEP_TIMEOUT_MS = 30_000
 # One browser, and one server and controller, per module (each start costs seconds).
 @pytest.fixture(scope="module")
 def browser():
-    from tests.conftest import CHROMIUM, CHROMIUM_ARGS
+    from tests.harness.browser import chromium
 
-    if sync_api is None:
-        pytest.skip("playwright is not installed")
-    if not CHROMIUM.exists():
-        pytest.skip(f"Chromium not installed at {CHROMIUM} (set APP_TEST_CHROMIUM)")
-    with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+    with chromium() as b:
         yield b
-        b.close()
 
 
 @pytest.fixture(scope="module")
@@ -304,34 +298,21 @@ def stack(module_imported_db, tmp_path_factory) -> Iterator[str]:
         yield base
 
 
-@contextlib.contextmanager
-def _api(base: str) -> Iterator[Any]:
+def _api(base: str) -> contextlib.AbstractContextManager[Any]:
     """An httpx client logged in as the experimenter (for setting a session up)."""
-    import httpx
+    from tests.harness.browser import api_client
 
-    from tests.harness.members import TEST_PASSWORD
-
-    with httpx.Client(base_url=base, timeout=30) as c:
-        page = c.get("/login")
-        token = page.text.split('name="login_csrf" value="')[1].split('"')[0]
-        c.post(
-            "/login", data={"username": USERNAME, "password": TEST_PASSWORD, "login_csrf": token}
-        )
-        c.headers["X-CSRF-Token"] = c.cookies["csrf_token"]
-        yield c
+    return api_client(base, USERNAME)
 
 
 def _desk(browser, base: str):
-    from tests.harness.members import TEST_PASSWORD
+    from tests.harness.browser import log_in
 
     desk = browser.new_context(viewport={"width": 1280, "height": 900})
     page = desk.new_page()
     # "Pair again?" confirmations, and the reason a skip or an early end asks for.
     page.on("dialog", lambda d: d.accept("lab-day test") if d.type == "prompt" else d.accept())
-    page.goto(base + "/login")
-    page.get_by_label("Username").fill(USERNAME)
-    page.get_by_label("Password").fill(TEST_PASSWORD)
-    page.get_by_role("button", name="Log in").click()
+    log_in(page, base, USERNAME)
     expect(page).to_have_url(base + "/")
     return desk, page
 

@@ -34,8 +34,6 @@ from app.services.errors import Invalid
 from app.storage.db import Database
 from app.storage.models import BCModel, Episode, Study
 from tests.conftest import (
-    CHROMIUM,
-    CHROMIUM_ARGS,
     ROOT,
     TEST_PASSWORD,
     start_controller,
@@ -384,33 +382,21 @@ def stack(db, time_scaled, tmp_path_factory) -> Iterator[str]:
 
 @pytest.mark.browser
 def test_the_refined_models_card_in_chromium(stack, time_scaled, parent):
+    from tests.harness.browser import chromium, logged_in_page
+
     sync_api = pytest.importorskip("playwright.sync_api")
-    if not CHROMIUM.exists():
-        pytest.skip(f"Chromium not installed at {CHROMIUM} (set APP_TEST_CHROMIUM)")
     mid = time_scaled["model_id"]
-    with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
-        try:
-            pg = b.new_context(viewport=DESKTOP).new_page()
-            errors: list[str] = []
-            pg.on("pageerror", lambda e: errors.append(str(e)))
-            pg.goto(stack + "/login")
-            pg.get_by_label("Username").fill(USERNAME)
-            pg.get_by_label("Password").fill(TEST_PASSWORD)
-            pg.get_by_role("button", name="Log in").click()
-            sync_api.expect(pg).to_have_url(stack + "/")
-            pg.goto(stack + "/bc")
-            card = pg.locator(f"#model-{mid}")
-            line = card.locator(".model-refinement")
-            sync_api.expect(line).to_be_visible()
-            sync_api.expect(line).to_contain_text(f"Refined from model #{parent} by time-scale")
-            sync_api.expect(line).to_contain_text("Wizard-of-Oz robot's RBF-2")
-            sync_api.expect(pg.locator(f"#model-{parent} .model-refinement")).to_have_count(0)
-            line.scroll_into_view_if_needed()
-            (ROOT / "test-artifacts").mkdir(exist_ok=True)
-            card.screenshot(path=str(ROOT / "test-artifacts" / "refinement-card.png"))
-            width = pg.evaluate("document.documentElement.scrollWidth")
-            assert width <= DESKTOP["width"], "the BC page scrolls sideways at 1280 px"
-            assert errors == []
-        finally:
-            b.close()
+
+    with chromium() as b, logged_in_page(b, stack, USERNAME, DESKTOP) as pg:
+        pg.goto(stack + "/bc")
+        card = pg.locator(f"#model-{mid}")
+        line = card.locator(".model-refinement")
+        sync_api.expect(line).to_be_visible()
+        sync_api.expect(line).to_contain_text(f"Refined from model #{parent} by time-scale")
+        sync_api.expect(line).to_contain_text("Wizard-of-Oz robot's RBF-2")
+        sync_api.expect(pg.locator(f"#model-{parent} .model-refinement")).to_have_count(0)
+        line.scroll_into_view_if_needed()
+        (ROOT / "test-artifacts").mkdir(exist_ok=True)
+        card.screenshot(path=str(ROOT / "test-artifacts" / "refinement-card.png"))
+        width = pg.evaluate("document.documentElement.scrollWidth")
+        assert width <= DESKTOP["width"], "the BC page scrolls sideways at 1280 px"

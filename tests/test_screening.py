@@ -31,8 +31,6 @@ from app.services.errors import Invalid, NotFound
 from app.storage.db import Database
 from app.storage.models import BCModel, Episode, Job, Study
 from tests.conftest import (
-    CHROMIUM,
-    CHROMIUM_ARGS,
     ROOT,
     TEST_PASSWORD,
     start_controller,
@@ -407,33 +405,18 @@ def stack(db, planted, tmp_path_factory) -> Iterator[str]:
 
 @pytest.fixture(scope="module")
 def browser(stack):
-    sync_api = pytest.importorskip("playwright.sync_api")
-    if not CHROMIUM.exists():
-        pytest.skip(f"Chromium not installed at {CHROMIUM} (set APP_TEST_CHROMIUM)")
-    with sync_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_ARGS)
+    from tests.harness.browser import chromium
+
+    with chromium() as b:
         yield b
-        b.close()
 
 
 @pytest.fixture
 def page(stack, browser):
-    sync_api = pytest.importorskip("playwright.sync_api")
-    ctx = browser.new_context(viewport=DESKTOP)
-    try:
-        pg = ctx.new_page()
-        pg.set_default_timeout(STEP_TIMEOUT_MS)
-        errors: list[str] = []
-        pg.on("pageerror", lambda e: errors.append(str(e)))
-        pg.goto(stack + "/login")
-        pg.get_by_label("Username").fill(USERNAME)
-        pg.get_by_label("Password").fill(TEST_PASSWORD)
-        pg.get_by_role("button", name="Log in").click()
-        sync_api.expect(pg).to_have_url(stack + "/")
+    from tests.harness.browser import logged_in_page
+
+    with logged_in_page(browser, stack, USERNAME, DESKTOP, STEP_TIMEOUT_MS) as pg:
         yield pg
-        assert errors == []
-    finally:
-        ctx.close()
 
 
 def _shot(page, name: str) -> None:
