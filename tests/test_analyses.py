@@ -224,3 +224,40 @@ def test_cached_results_follow_a_new_rating(imported_db, client_for):
     )
     assert r.status_code == 201
     assert c.get(f"/api/studies/{sid}/results").json()["n_ratings"] == 1
+
+
+def test_within_run_check_lists_a_recorded_run_with_a_gap_and_skips_imported_ones():
+    """A run recorded here whose performer stream or human hand has a gap (a late loop can
+    outrun a replayed wizard) is listed with why it has no ratio; an imported run, which has no
+    performer stream at all, is left out: it has nothing to compare inside the run."""
+    import numpy as np
+
+    from app.domain.tasks import FISTBUMP
+    from app.services.analyses import LoadedEpisode, within_run_check
+    from app.storage.repo import EpisodeInfo
+
+    def episode(eid: int, source: str | None, **arrays) -> LoadedEpisode:
+        info = EpisodeInfo(
+            id=eid, study_id=1, participant_id=1, participant_code="P-1", participant_ref=None,
+            participant_excluded=False, session_id=1, section_id=1, section_position=1,
+            condition="diversion:RBF-4", block=None, trial_id=eid, trial_position=1, n_steps=60,
+            step_period=0.05, content_hash=None, incomplete=False, excluded=False,
+            excluded_reason=None, flags=[], source=source,
+        )  # fmt: skip
+        return LoadedEpisode(info, {"joints": np.zeros((60, 6)), **arrays})
+
+    hand = np.zeros((60, 3))
+    out = within_run_check(
+        [
+            episode(1, "controller", performer_joints=None, human_hand=hand),
+            episode(2, "controller", performer_joints=np.zeros((60, 6)), human_hand=None),
+            episode(3, "published", performer_joints=None, human_hand=hand),
+        ],
+        FISTBUMP,
+        None,
+    )
+    rows = {r["episode_id"]: r for r in out["RBF-4"]["episodes"]}
+    assert set(rows) == {1, 2}
+    assert rows[1]["reason"] == "the performer's joints were not recorded at every step"
+    assert rows[2]["reason"].startswith("the human hand was not recorded at every step")
+    assert out["RBF-4"]["runs"] == 2 and out["RBF-4"]["n"] == 0

@@ -183,9 +183,12 @@ def test_recorded_diversion_runs_are_checked_within_the_run(controller, imported
         (row,) = within[rbf]["episodes"]
         assert row["episode_id"] == eid
         print(f"\n{rbf}: realised ratio inside the run {row.get('ratio')}")
-        if no_pose[rbf]:
-            # On a loaded machine the late loop can outrun the replayed recording: the run is
-            # still listed, with why it has no ratio.
+        with imported_db.read() as s:
+            steps = list(s.scalars(select(Step).where(Step.episode_id == eid)))
+        gaps = no_pose[rbf] or any(st.performer_joints is None for st in steps)
+        if gaps:
+            # On a loaded machine the late loop can outrun the replayed recording (no pose, or
+            # the wizard's stream has ended): the run is still listed, with why it has no ratio.
             assert "not recorded at every step" in row["reason"]
             continue
         # The commands are exact (tests/test_diversion.py); the puppet's measured joints follow

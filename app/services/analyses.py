@@ -615,15 +615,23 @@ def within_run_check(episodes: list[LoadedEpisode], task: Task, params: Any) -> 
     for e in episodes:
         mode, _, rbf = e.info.condition.partition(":")
         a = cast(Arrays, e.arrays)  # the three arrays used below are checked not None first
-        if mode != "diversion" or any(a.get(k) is None for k in ("performer_joints", "joints")):
+        if mode != "diversion" or a.get("joints") is None:
+            continue
+        # app.controller.recorder.CONTROLLER_SOURCE, the prefix of every run recorded here.
+        recorded_here = (e.info.source or "").startswith("controller")
+        if a.get("performer_joints") is None and not recorded_here:
             continue  # imported runs: no performer stream, nothing to compare inside the run
-        if a.get("human_hand") is None:
-            # A recorded run stays in the check, with why it has no ratio: dropping it would
-            # hide a run the researcher made.
-            rows[rbf].append({
-                "episode_id": e.info.id, "subject": e.label,
-                "reason": "the human hand was not recorded at every step (a step without a pose)",
-            })  # fmt: skip
+        # A run recorded here stays in the check, with why it has no ratio: dropping it would
+        # hide a run the researcher made.
+        missing = None
+        if a.get("performer_joints") is None:
+            # The wizard's stream ended or did not answer at some step (a late loop can outrun
+            # a replayed wizard): φ_nor cannot be measured over the whole run.
+            missing = "the performer's joints were not recorded at every step"
+        elif a.get("human_hand") is None:
+            missing = "the human hand was not recorded at every step (a step without a pose)"
+        if missing is not None:
+            rows[rbf].append({"episode_id": e.info.id, "subject": e.label, "reason": missing})
             continue
         values = {}
         for name, q in (("performer", clamp(a["performer_joints"])), ("puppet", a["joints"])):
