@@ -227,6 +227,17 @@ def module_imported_db(imported_sqlite_template, tmp_path_factory):
     d.dispose()
 
 
+@pytest.fixture
+def cli_env(db, monkeypatch):
+    """`python -m app …` called in-process (app.cli.main) finds ``db``."""
+    from app.config import get_settings
+
+    monkeypatch.setenv("APP_DATABASE_URL", db.url)
+    get_settings.cache_clear()
+    yield
+    get_settings.cache_clear()
+
+
 TEST_PASSWORD = "correct horse battery"
 
 

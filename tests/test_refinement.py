@@ -39,7 +39,9 @@ from tests.conftest import (
     start_controller,
     start_server,
 )
-from tests.test_screening import planted_map, planted_policy, register
+from tests.test_screening import (
+    wrong_models_and_empty_study,
+)
 
 EVALUATION = 3  # the published evaluation study
 HBF = 1  # the published HBF collection study
@@ -296,33 +298,10 @@ def test_weighting_retrains_on_demonstrations_near_the_target(db, parent):
 # -- bad input: exit 2, one line, nothing stored -----------------------------------------------
 
 
-@pytest.fixture
-def cli_env(db, monkeypatch):
-    from app.config import get_settings
-
-    monkeypatch.setenv("APP_DATABASE_URL", db.url)
-    get_settings.cache_clear()
-    yield
-    get_settings.cache_clear()
-
-
 def test_bad_input_is_refused_and_nothing_is_stored(db, parent, tmp_path, capsys, cli_env):
     from app import cli
 
-    other_joints = register(
-        db,
-        planted_policy(
-            *planted_map(), joint_names=tuple(f"L{n[1:]}" for n in FISTBUMP.joint_names)
-        ),
-        tmp_path,
-    )
-    with db.write() as s:
-        other = Study(name="a handshake study", kind="hbf_collection", task="handshake", config={})
-        empty = Study(name="no streams yet", kind="evaluation", config={})
-        s.add_all([other, empty])
-        s.flush()
-        other_id, empty_id = other.id, empty.id
-    other_task = register(db, planted_policy(*planted_map()), tmp_path, study_id=other_id)
+    other_joints, other_task, empty_id = wrong_models_and_empty_study(db, tmp_path)
     before = counts(db)
     m, ev = str(parent), str(EVALUATION)
     cases = [

@@ -310,17 +310,9 @@ def _cli(capsys, *argv: str) -> tuple[int, str]:
     return rc, capsys.readouterr().err.strip()
 
 
-@pytest.fixture
-def cli_env(db, monkeypatch):
-    from app.config import get_settings
-
-    monkeypatch.setenv("APP_DATABASE_URL", db.url)
-    get_settings.cache_clear()
-    yield
-    get_settings.cache_clear()
-
-
-def test_bad_input_is_refused_and_nothing_is_stored(db, planted, tmp_path, capsys, cli_env):
+def wrong_models_and_empty_study(db, tmp_path) -> tuple[int, int, int]:
+    """The bad inputs of the screening and refinement commands: a model driving another joint
+    set, a model of another task, and an evaluation study with no human streams (their ids)."""
     other_joints = register(
         db,
         planted_policy(
@@ -335,6 +327,11 @@ def test_bad_input_is_refused_and_nothing_is_stored(db, planted, tmp_path, capsy
         s.flush()
         other_id, empty_id = other.id, empty.id
     other_task = register(db, planted_policy(*planted_map()), tmp_path, study_id=other_id)
+    return other_joints, other_task, empty_id
+
+
+def test_bad_input_is_refused_and_nothing_is_stored(db, planted, tmp_path, capsys, cli_env):
+    other_joints, other_task, empty_id = wrong_models_and_empty_study(db, tmp_path)
     before = counts(db)
     cases = [
         ((str(planted[0]), "--against", "999999"), "study 999999 not found"),
