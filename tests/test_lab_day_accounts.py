@@ -405,6 +405,7 @@ def test_import_page_shows_counts_or_the_error_in_words(page, stack, published_d
 @browser_test
 def test_running_board_timeline_and_next_participant(page, stack):
     from app.services.runner import CONSENT_VERSION
+    from app.web.lab import RUNNING_REFRESH_S
 
     expect = _expect()
     with _api(stack.base) as c, httpx.Client(base_url=stack.base) as tablet:
@@ -425,18 +426,21 @@ def test_running_board_timeline_and_next_participant(page, stack):
         tablet.get(f"/api/tablet/{token}/state")  # the tablet's first poll
         _wait_controller_idle(c)
         assert c.post(f"/api/sessions/{sid}/record").status_code == 200
-        page.reload()
-        expect(row.locator("td.recording")).to_contain_text("recording", timeout=STEP_TIMEOUT_MS)
-        expect(row.locator("td.tablet")).to_have_text("connected")
+        # No page.reload(): the board refreshes itself (meta refresh), and a reload racing
+        # that refresh is aborted by the browser. Waiting for it is what the experimenter does.
+        board_refresh_ms = (RUNNING_REFRESH_S + 10) * 1000
+        expect(row.locator("td.recording")).to_contain_text("recording", timeout=board_refresh_ms)
+        expect(row.locator("td.tablet")).to_have_text("connected", timeout=board_refresh_ms)
         _shot(page, "running")
         v = _wait_step(c, sid, ("rating",))
         eid = v["step"]["episode_id"]
         c.post(f"/api/sessions/{sid}/open-rating", json={"episode_id": eid})
         body = {"value": 4, "client_request_id": uuid.uuid4().hex, "episode_id": eid}
         assert tablet.post(f"/api/tablet/{token}/ratings", json=body).status_code == 201
-        page.reload()
-        expect(row.locator("td.recording")).to_have_text("—")
-        expect(row.locator("td.last-rating")).to_have_text(re.compile(r"\d\d:\d\d:\d\d UTC"))
+        expect(row.locator("td.recording")).to_have_text("—", timeout=board_refresh_ms)
+        expect(row.locator("td.last-rating")).to_have_text(
+            re.compile(r"\d\d:\d\d:\d\d UTC"), timeout=board_refresh_ms
+        )
         c.post(f"/api/sessions/{sid}/actions", json={"kind": "pause"})
         c.post(f"/api/sessions/{sid}/actions", json={"kind": "resume"})
         # The session page: its timeline grows while the runner moves on.
