@@ -215,6 +215,16 @@ def test_replay_controller_takes_no_browser_frames(imported_db):
         assert closed.value.rcvd.code == 1008 and "browser" in closed.value.rcvd.reason
 
 
+def _state_when(base: str, ok, timeout_s: float = 30.0) -> dict:
+    """The controller's /state once ``ok`` holds for it (the last one read if it never does)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        st = httpx.get(base + "/state").json()
+        if ok(st) or time.monotonic() > deadline:
+            return st
+        time.sleep(0.05)
+
+
 def _new_trial(db) -> tuple[int, int]:
     """A replayed WoZ episode (its performer joints move the simulated wizard) and a new trial."""
     src, trial = replay_and_trial(db, "wizard_of_oz", study_id=3)
@@ -320,7 +330,9 @@ def test_camera_page_in_chromium(browser_controller, person_jpeg, tmp_path):
             _plausible_arm(stats["last"]["wrist"], stats["last"]["elbow"])
             # One frame in flight: every frame sent so far was answered, or is the one in flight.
             assert stats["sent"] - stats["acks"] in (0, 1)
-            st = httpx.get(browser_controller + "/state").json()
+            # /state's pose_ok says the newest pose is younger than max_age now; on a loaded
+            # machine one /state read can fall between two slow estimates, so wait for it.
+            st = _state_when(browser_controller, lambda s: s["pose_ok"] is True)
             assert st["browser_camera"]["connected"] is True and st["pose_ok"] is True
             assert "pose" in page.text_content("#pose")
         finally:

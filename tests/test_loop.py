@@ -240,24 +240,33 @@ def test_late_steps_are_counted(published):
 class _Const:
     """A stand-in policy object with the LoadedPolicy run-time interface (window 10)."""
 
+    def __init__(self, pad: str = "repeat_first") -> None:
+        self.pad = pad
+
     def state_window(self):
         from app.bc.policy import StateWindow
 
-        return StateWindow(10, "repeat_first")
+        return StateWindow(10, self.pad)
 
     def act(self, state):
         assert len(state) == 60
         return kin.HOME_POSE + 0.1
 
 
-def test_bc_mode_holds_rest_until_window_full(published):
-    clock = FakeClock()
-    loop, _ = sim_loop(published, clock)
-    rows = []
-    loop.run_episode(make_mode("bc:7", policy_loader=lambda i: _Const()), rows.append, steps=15)
-    cmd = np.array([r["command"] for r in rows])
-    np.testing.assert_allclose(cmd[:9], np.tile(kin.HOME_POSE, (9, 1)), atol=1e-12)
-    assert np.all(cmd[9] != kin.HOME_POSE)
+def test_bc_mode_acts_from_the_first_pose_as_trained(published):
+    """A window padded as in training (repeat_first, zeros) gives a state from the first pose,
+    so the policy acts at once; only pad "drop" (no state until w poses) holds the rest pose."""
+    for pad, resting in (("repeat_first", 0), ("zeros", 0), ("drop", 9)):
+        clock = FakeClock()
+        loop, _ = sim_loop(published, clock)
+        rows = []
+        mode = make_mode("bc:7", policy_loader=lambda i, pad=pad: _Const(pad))
+        loop.run_episode(mode, rows.append, steps=15)
+        cmd = np.array([r["command"] for r in rows])
+        np.testing.assert_allclose(
+            cmd[:resting], np.tile(kin.HOME_POSE, (resting, 1)), atol=1e-12
+        )
+        assert np.all(cmd[resting] != kin.HOME_POSE), pad
 
 
 def test_recorder_completes_episode_with_hash(published, db):

@@ -102,16 +102,23 @@ def test_scale_one_is_the_unrefined_policy(db, parent, streams):
 
 
 def test_a_slowed_reach_takes_longer_and_arrives_at_the_same_hold():
-    """A jump from rest to a reach pose held still: with s the commanded hand covers the same
-    path in about 1/s as many steps, then sits exactly on the policy's hold."""
+    """A jump from rest to a reach pose held still (the policy's first μ already out): with s
+    the arm moves at s times its joint speed limit and the playback at s steps per step, so the
+    commanded hand covers the same path in 1/s as many steps as the slower of the two needs,
+    then sits exactly on the policy's hold."""
     reach = kin.HOME_POSE + np.array([-1.0, 0.0, 0.0, -0.3, 0.0, 0.0])
-    mus = np.vstack([reach] * 20)
+    mus = np.vstack([reach] * 60)
+    dt = FISTBUMP.step_period
     for s in (0.5, 0.25):
-        cmd = apply_reach_time_scale(mus, s)
+        cmd = apply_reach_time_scale(mus, s, period_s=dt)
         d = np.linalg.norm(kin.hand_pose(cmd)[0] - kin.hand_pose(kin.HOME_POSE)[0], axis=1)
         far = np.linalg.norm(kin.hand_pose(reach)[0] - kin.hand_pose(kin.HOME_POSE)[0])
         arrive = int(np.argmax(d >= far - 1e-9))
-        assert arrive == round(1 / s) - 1  # step 0 is already s of the way
+        joint_steps = np.max(np.abs(reach - kin.HOME_POSE) / (s * kin.SPEED * dt))
+        # Step 0 is already one step of the way.
+        assert arrive == max(round(1 / s), int(np.ceil(joint_steps - 1e-9))) - 1
+        unslowed = np.max(np.abs(reach - kin.HOME_POSE) / (kin.SPEED * dt))
+        assert arrive >= int(np.ceil(unslowed / s - 1e-9)) - 1  # the arm's speed, scaled by s
         assert np.all(np.diff(d[: arrive + 1]) > 0)  # a steady reach, no jump
         np.testing.assert_allclose(cmd[arrive:], mus[arrive:])
 
@@ -193,7 +200,7 @@ def test_a_refined_model_is_a_model_like_the_others(db, parent, time_scaled):
 def test_a_refined_model_loads_and_runs_in_the_live_loop(db, time_scaled, streams):
     """The controller's mode for ``bc:ID`` (the loader as the controller calls it) applies the
     refined model's time-scale: its commands are the parent's μ played back by
-    ReachTimeScale, after the rest pose while the state window fills."""
+    ReachTimeScale from the first pose (the window padded as in training)."""
     mid = time_scaled["model_id"]
     mode = make_mode(f"bc:{mid}", policy_loader=lambda i: bc_jobs.load_model(db, i))
     s = time_scaled["parameters"]["reach_time_scale"]
@@ -202,16 +209,10 @@ def test_a_refined_model_loads_and_runs_in_the_live_loop(db, time_scaled, stream
     policy = bc_jobs.load_model(db, mid)
     window = policy.state_window()
     mus = []
-    for k, pose in enumerate(obs):
-        state = window.push(pose)
-        got = mode.command(pose, None, None)
-        if k < window.window - 1:
-            np.testing.assert_array_equal(got, kin.HOME_POSE)
-        else:
-            mus.append(policy.act(state))
-    mode.reset()
+    for pose in obs:
+        mus.append(policy.act(window.push(pose)))
     want = apply_reach_time_scale(np.asarray(mus), s)
-    got = [mode.command(p, None, None) for p in obs][window.window - 1 :]
+    got = [mode.command(p, None, None) for p in obs]
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
     # The live loop with a FakeClock (what screening runs) executes them, clamped.
     run = replay_policy(policy, obs, model_id=mid)

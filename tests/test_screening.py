@@ -83,13 +83,15 @@ def planted_policy(
 
 
 def expected_commands(a: np.ndarray, b: np.ndarray, obs: np.ndarray, dt: float) -> np.ndarray:
-    """What the live loop must send: the rest pose until w poses have come, then A s + b, each
-    clamped into the joint limits and to what the joint speeds allow in one period."""
+    """What the live loop must send: A s + b from the first pose, s padded before the episode
+    start by repeating the first pose (the training rule), each clamped into the joint limits
+    and to what the joint speeds allow in one period."""
     prev = kin.clamp(kin.HOME_POSE)
     step = kin.SPEED * dt
+    padded = np.concatenate([np.repeat(obs[:1], WINDOW - 1, axis=0), obs])
     out = []
     for k in range(len(obs)):
-        raw = kin.HOME_POSE if k < WINDOW - 1 else a @ obs[k - WINDOW + 1 : k + 1].reshape(-1) + b
+        raw = a @ padded[k : k + WINDOW].reshape(-1) + b
         prev = np.clip(kin.clamp(raw), prev - step, prev + step)
         out.append(prev)
     return np.asarray(out)

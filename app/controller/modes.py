@@ -108,10 +108,13 @@ class PolicyMode(Mode):
         self.window = policy.state_window()
         # Here, not at the top: app.bc imports torch, which a controller without a BC mode
         # never needs (a PolicyMode exists only once a model, and so torch, is loaded).
-        from app.bc.refine import ReachTimeScale, reach_time_scale
+        from app.bc.refine import ReachTimeScale, reach_time_scale, run_time_period
 
-        scale = reach_time_scale(getattr(policy, "metadata", None))
-        self.time_scale: Any = None if scale is None else ReachTimeScale(scale, self.rest)
+        meta = getattr(policy, "metadata", None)
+        scale = reach_time_scale(meta)
+        self.time_scale: Any = (
+            None if scale is None else ReachTimeScale(scale, self.rest, run_time_period(meta))
+        )
         self.reset()
 
     def reset(self) -> None:
@@ -130,7 +133,11 @@ class PolicyMode(Mode):
             return None
         state = self.window.push(observation)
         self.poses += 1
-        if state is None or self.poses < self.window.window:
+        # The state window pads the first w-1 steps exactly as training did (repeat_first or
+        # zeros), so the policy acts from the first pose, as in the published BC runs (robot
+        # reach onset at step 0); holding rest until the window fills would play a trajectory
+        # the policy never learnt and that e_imit does not score. Only "drop" has no state yet.
+        if state is None:
             return self.rest.copy()
         mu = np.asarray(self.policy.act(state), dtype=np.float64)
         return mu if self.time_scale is None else self.time_scale.step(mu)

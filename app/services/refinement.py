@@ -170,12 +170,17 @@ def reference_values(
 # -- the methods -----------------------------------------------------------------------------
 
 
-def _with_run_time(policy: Any, scale: float) -> Any:
+def _with_run_time(policy: Any, scale: float, period_s: float | None = None) -> Any:
     from app.bc.policy import LoadedPolicy
-    from app.bc.refine import REACH_TIME_SCALE, RUN_TIME
+    from app.bc.refine import REACH_TIME_SCALE, RUN_TIME, STEP_PERIOD, run_time_period
 
     meta = dict(policy.metadata)
-    meta[RUN_TIME] = {**(meta.get(RUN_TIME) or {}), REACH_TIME_SCALE: float(scale)}
+    period = run_time_period(meta) if period_s is None else float(period_s)
+    meta[RUN_TIME] = {
+        **(meta.get(RUN_TIME) or {}),
+        REACH_TIME_SCALE: float(scale),
+        STEP_PERIOD: period,
+    }
     return LoadedPolicy(policy.model, meta)
 
 
@@ -188,37 +193,46 @@ def calibrate_time_scale(
     settings: AnalysisSettings,
 ) -> dict[str, Any]:
     """Bisection on s in [SCALE_MIN, 1] for a zero calibration gap in RBF-2 (the gap grows with
-    s: a slower playback makes a slower reach); the s with the smallest |gap| tried."""
+    s: a slower playback makes a slower reach); the s with the smallest |gap| tried.
+
+    A scale at which RBF-2 is defined on fewer than half the calibration streams it is defined
+    on at s = 1 counts as too slow: the reach no longer ends inside the episode, and a mean gap
+    over the few that still do would say nothing about the rest."""
     mine = [e for e in streams if e.label in set(who)]
+    period = get_task(task_name).step_period
 
-    def gap(s: float) -> float | None:
-        p = policy if s == 1.0 else _with_run_time(policy, s)
-        vals = simulated_values(p, mine, task_name, [TIME_SCALED_RBF], settings)
-        return cast(float | None, _gap(vals[TIME_SCALED_RBF], ref, who))
+    def gap(s: float) -> tuple[float | None, int]:
+        p = policy if s == 1.0 else _with_run_time(policy, s, period)
+        vals = simulated_values(p, mine, task_name, [TIME_SCALED_RBF], settings)[TIME_SCALED_RBF]
+        n = sum(1 for w in who if vals.get(w) is not None and ref.get(w) is not None)
+        return cast(float | None, _gap(vals, ref, who)), n
 
-    tried: list[tuple[float, float]] = []
-    g1 = gap(1.0)
+    tried: list[tuple[float, float, int]] = []
+    g1, n1 = gap(1.0)
     if g1 is None:
         raise Invalid(f"{TIME_SCALED_RBF} is undefined on every calibration stream")
-    tried.append((1.0, g1))
+    tried.append((1.0, g1, n1))
+
+    def too_slow(g: float | None, n: int) -> bool:
+        return g is None or 2 * n < n1 or g < 0
+
     if g1 > 0:
         lo, hi = SCALE_MIN, 1.0
-        g_lo = gap(lo)
-        if g_lo is not None:
-            tried.append((lo, g_lo))
-        if g_lo is not None and g_lo < 0:
+        g_lo, n_lo = gap(lo)
+        if g_lo is not None and 2 * n_lo >= n1:
+            tried.append((lo, g_lo, n_lo))
+        if too_slow(g_lo, n_lo):
             for _ in range(BISECTION_STEPS):
                 mid = (lo + hi) / 2
-                g = gap(mid)
-                if g is None:
-                    break
-                tried.append((mid, g))
-                lo, hi = (mid, hi) if g < 0 else (lo, mid)
+                g, n = gap(mid)
+                if g is not None and 2 * n >= n1:
+                    tried.append((mid, g, n))
+                lo, hi = (mid, hi) if too_slow(g, n) else (lo, mid)
     best = min(tried, key=lambda t: abs(t[1]))
     return {
         "reach_time_scale": round(best[0], 6),
         "calibration_gap": best[1],
-        "tried": [{"scale": round(s, 6), "gap": g} for s, g in tried],
+        "tried": [{"scale": round(s, 6), "gap": g, "defined": n} for s, g, n in tried],
     }
 
 
@@ -406,7 +420,7 @@ def refine(
             policy, streams, task_name, ref[TIME_SCALED_RBF], calib, settings
         )
         seconds = time.perf_counter() - t0
-        refined = _with_run_time(policy, cal["reach_time_scale"])
+        refined = _with_run_time(policy, cal["reach_time_scale"], get_task(task_name).step_period)
         card = {
             **base_card,
             "parameters": {"reach_time_scale": cal["reach_time_scale"]},
