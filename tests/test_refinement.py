@@ -163,6 +163,28 @@ def test_time_scaling_toward_a_planted_target_moves_rbf2(db, parent, streams, be
         assert abs(c) < tol, (rid, c)
 
 
+def test_no_reliable_gap_is_not_refined(db, parent, streams, before):
+    """A target the calibration half cannot tell from the policy (its own values, and the same
+    plus a zero-mean jitter) leaves the reach at its own speed (s = 1) and says why; the
+    significance is scipy's paired t-test on the same pairs."""
+    from scipy import stats
+
+    policy = bc_jobs.load_model(db, parent)
+    own = dict(before["RBF-2"])
+    calib, _ = refinement.split_participants(list(own))
+    cal = refinement.calibrate_time_scale(policy, streams, "fistbump", own, calib, SETTINGS)
+    assert cal["reach_time_scale"] == 1.0 and "no reliable RBF-2 gap" in cal["not_refined"]
+    assert len(cal["tried"]) == 1  # nothing else was simulated
+    rng = np.random.default_rng(1)
+    jitter = {w: None if v is None else v + rng.normal(0, 0.01) for w, v in own.items()}
+    test = refinement.gap_test(own, jitter, calib, 0.05)
+    pairs = [(own[w], jitter[w]) for w in calib if own[w] is not None]
+    want = stats.ttest_rel(*np.asarray(pairs).T)
+    assert test["p"] == pytest.approx(want.pvalue) and test["reliable"] is bool(want.pvalue < 0.05)
+    far = {w: None if v is None else 0.5 * v for w, v in own.items()}
+    assert refinement.gap_test(own, far, calib, 0.05)["reliable"] is True
+
+
 @pytest.fixture(scope="module")
 def time_scaled(db, parent) -> dict:
     return refinement.refine(db, parent, EVALUATION, "time_scale", ["RBF-2"], actor="test")

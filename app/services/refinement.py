@@ -201,9 +201,13 @@ def calibrate_time_scale(
     mine = [e for e in streams if e.label in set(who)]
     period = get_task(task_name).step_period
 
+    unrefined: dict[str, float | None] = {}
+
     def gap(s: float) -> tuple[float | None, int]:
         p = policy if s == 1.0 else _with_run_time(policy, s, period)
         vals = simulated_values(p, mine, task_name, [TIME_SCALED_RBF], settings)[TIME_SCALED_RBF]
+        if s == 1.0:
+            unrefined.update(vals)
         n = sum(1 for w in who if vals.get(w) is not None and ref.get(w) is not None)
         return cast(float | None, _gap(vals, ref, who)), n
 
@@ -212,6 +216,18 @@ def calibrate_time_scale(
     if g1 is None:
         raise Invalid(f"{TIME_SCALED_RBF} is undefined on every calibration stream")
     tried.append((1.0, g1, n1))
+    test = gap_test(unrefined, ref, who, settings.alpha)
+    if not test["reliable"]:
+        # A gap the calibration half cannot tell from zero is noise: slowing the reach to
+        # close it would fit that half and move the others away (seen on held-out streams).
+        return {
+            "reach_time_scale": 1.0,
+            "calibration_gap": g1,
+            "tried": [{"scale": 1.0, "gap": g1, "defined": n1}],
+            "gap_test": test,
+            "not_refined": f"no reliable {TIME_SCALED_RBF} gap on the calibration half "
+            f"({test['text']}): the reach is left at its own speed",
+        }
 
     def too_slow(g: float | None, n: int) -> bool:
         return g is None or 2 * n < n1 or g < 0
@@ -233,7 +249,38 @@ def calibrate_time_scale(
         "reach_time_scale": round(best[0], 6),
         "calibration_gap": best[1],
         "tried": [{"scale": round(s, 6), "gap": g, "defined": n} for s, g, n in tried],
+        "gap_test": test,
     }
+
+
+def gap_test(
+    policy: dict[str, float | None],
+    ref: dict[str, float | None],
+    who: Sequence[str],
+    alpha: float,
+) -> dict[str, Any]:
+    """Paired t-test of the policy's values against the target's on ``who``: is the gap
+    there at all (p < alpha, at least 3 pairs)?"""
+    from scipy import stats
+
+    pairs = [
+        (cast(float, policy[w]), cast(float, ref[w]))
+        for w in who
+        if policy.get(w) is not None and ref.get(w) is not None
+    ]
+    if len(pairs) < 3:
+        return {"n": len(pairs), "t": None, "p": None, "reliable": False,
+                "text": f"{len(pairs)} pairs, too few for a test"}  # fmt: skip
+    a, b = np.asarray(pairs).T
+    d = a - b
+    if np.allclose(d, d[0]):  # no spread: t is undefined, the gap is its constant value
+        p = 0.0 if abs(d[0]) > 1e-12 else 1.0
+        return {"n": len(pairs), "t": None, "p": p, "reliable": p < alpha,
+                "text": f"every difference {d[0]:.3g}, n = {len(pairs)}"}  # fmt: skip
+    res = stats.ttest_rel(a, b)
+    t, p = float(res.statistic), float(res.pvalue)
+    return {"n": len(pairs), "t": t, "p": p, "reliable": bool(p < alpha),
+            "text": f"paired t = {t:.2f}, p = {p:.3f}, n = {len(pairs)}"}  # fmt: skip
 
 
 def demonstration_weights(
@@ -425,9 +472,13 @@ def refine(
             **base_card,
             "parameters": {"reach_time_scale": cal["reach_time_scale"]},
             "calibration": cal,
-            "summary": f"same weights as model {model_id}, reach played back at "
-            f"{cal['reach_time_scale']:.3f}× speed (calibrated on {len(calib)} participants' "
-            f"{TIME_SCALED_RBF})",
+            "summary": (
+                f"same weights as model {model_id}, not slowed: {cal['not_refined']}"
+                if cal.get("not_refined")
+                else f"same weights as model {model_id}, reach played back at "
+                f"{cal['reach_time_scale']:.3f}× speed (calibrated on {len(calib)} "
+                f"participants' {TIME_SCALED_RBF})"
+            ),
         }
         dataset, snapshot = parent.dataset, dict(parent.dataset_snapshot or {})
         loss = list(parent.loss_curve or [])
