@@ -1,8 +1,11 @@
 """`make bench`: every benchmark of the project, one table, and bench-results.json.
 
 Each part runs in its own process (so one part's threads and allocations do not colour
-another's figures) and writes its figures as JSON; this script prints them side by side with
-the targets from the issues.
+another's figures) and writes its figures as JSON, each beside the floor or baseline it
+measured in the same run; this script prints one table (figure, floor or baseline, ratio,
+target, met, and the previous run's value from the bench-results.json it replaces, with that
+run's commit) and writes bench-results.json. ``--only PART`` reruns one part and keeps the
+others' figures.
 """
 
 from __future__ import annotations
@@ -16,90 +19,116 @@ import sys
 import tempfile
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 PARTS = {
     "app": ["scripts/bench_app.py"],
     "bc": ["scripts/bench_bc.py"],
     "controller": ["scripts/bench_controller.py"],
-    "load": ["scripts/load_test.py", "--seconds", "20"],
+    "ratings": ["scripts/bench_ratings.py"],
     "screening": ["scripts/bench_screening.py"],
+    "load": ["scripts/load_test.py", "--seconds", "20"],
 }
 
+Row = dict[str, Any]
 
-def rows_of(name: str, part: dict) -> list[tuple[str, float | None, float | None, str, str]]:
-    """(figure, median, p99, unit, target [; ratio to the in-process baseline])."""
-    out = []
+
+def _row(
+    figure: str,
+    value: float | None,
+    unit: str,
+    target: str = "",
+    baseline: float | None = None,
+    baseline_label: str = "",
+    met: bool | None = None,
+) -> Row:
+    ratio = value / baseline if value is not None and baseline else None
+    return {"figure": figure, "value": value, "unit": unit, "baseline": baseline,
+            "baseline_label": baseline_label, "ratio": ratio, "target": target, "met": met}  # fmt: skip
+
+
+def rows_of(name: str, part: dict) -> list[Row]:
+    """A part's figures in the common form: its own ``rows`` when it writes them (the figure
+    beside its floor or baseline from the same run), else read from its older JSON."""
+    rows = part.get("rows") or []
+    if rows and "figure" in rows[0]:
+        return [dict(r) for r in rows]
+    out: list[Row] = []
     if name == "app":
-        for r in part["rows"]:
-            out.append((r["name"], r["median"], r["p99"], "ms", r.get("target", "")))
-    elif name == "bc":
-        t = part["stacked_train_seconds"]
-        base = part["baseline_extrapolated_seconds"]
-        out.append(("BC training, both models, 500 epochs (wall)", t, None, "s",
-                    f"< 30 s; {base / t:.1f}× faster than the single-model loop"))  # fmt: skip
-        inf = part["inference_ms"]
-        out.append(("BC inference, batch 1", inf["p50"], inf["p99"], "ms", "p99 < 1 ms"))
-    elif name == "controller":
-        for run, stages in part["results"].items():
-            for stage, v in stages.items():
-                if isinstance(v, dict) and "p50" in v:
-                    target = {"frame_to_command": "p99 ≤ 33 ms", "jitter": "p99 ≤ 5 ms"}.get(
-                        stage, ""
-                    )
-                    out.append((f"control loop {run}: {stage}", v["p50"], v["p99"], "ms", target))
+        for r in rows:
+            out.append(_row(f"{r['name']} (p99; median {r['median']:.3g})", r["p99"],
+                            r.get("unit", "ms"), r.get("target", "")))  # fmt: skip
     elif name == "screening":
         n = f"{part['streams']} streams, {part['steps']} steps"
         r, w = part["replay_seconds"], part["screen_seconds"]
-        out.append((f"screening one model: replay ({n})", r["p50"], r["p99"], "s", ""))
-        out.append((f"screening one model: whole screen ({n})", w["p50"], w["p99"], "s", "< 5 s"))
+        out.append(_row(f"screening one model: whole screen ({n}), p99", w["p99"], "s", "< 5 s",
+                        r["p99"], "its replay through the loop", w["p99"] < 5))  # fmt: skip
         for method, v in part.get("refine", {}).items():
             label = f"refinement {method} ({part['refine_epochs']} epochs), whole run"
-            out.append((label, v["seconds"], None, "s", "< 60 s"))
+            out.append(_row(label, v["seconds"], "s", "< 60 s", met=v["seconds"] < 60))
     elif name == "load":
         f = part["figures"]
-        out.append(
-            (
-                f"load {f['seconds']:.0f} s: failed requests of {f['requests']}",
-                f["failed_requests"],
-                None,
-                "",
-                "0",
-            )
-        )
-        for key, label in (
-            ("rating_submit_ms", "rating submit"),
-            ("open_rating_ms", "open rating"),
-            ("tablet_state_ms", "tablet state"),
-        ):
-            out.append((f"load: {label}", f[key]["p50"], f[key]["p99"], "ms", ""))
-        for path, v in f["dashboard_ms"].items():
-            out.append((f"load: dashboard {path}", v["p50"], v["p99"], "ms", ""))
+        out.append(_row(f"load {f['seconds']:.0f} s, closed loop: failed requests of "
+                        f"{f['requests']}", f["failed_requests"], "", "0",
+                        met=f["failed_requests"] == 0))  # fmt: skip
         j = f["jitter_under_load"]
-        out.append(
-            (
-                "load: controller period deviation under load",
-                j["period_dev_ms_p50"],
-                j["period_dev_ms_p99"],
-                "ms",
-                "p99 ≤ 5 ms (idle target)",
-            )
-        )
+        out.append(_row("load: controller period deviation p99 under saturation",
+                        j["period_dev_ms_p99"], "ms"))  # fmt: skip
     return out
 
 
-def print_table(results: dict) -> None:
-    print("| figure | median | p99 | unit | target |")
-    print("|---|---|---|---|---|")
+def _fmt(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.3g}"
+    return str(v)
+
+
+def _commit() -> str | None:
+    r = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True,
+                       text=True)  # fmt: skip
+    if r.returncode != 0:
+        return None
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                           capture_output=True, text=True).stdout.strip()  # fmt: skip
+    return r.stdout.strip() + ("+changes" if dirty else "")
+
+
+def _previous(path: Path) -> dict | None:
+    """The last run's figures (bench-results.json is kept to compare across commits)."""
+    try:
+        return dict(json.loads(path.read_text()))
+    except (OSError, ValueError):
+        return None
+
+
+def print_table(results: dict, previous: dict | None = None) -> None:
+    before: dict[tuple[str, str], Any] = {}
+    for name, part in (previous or {}).get("parts", {}).items():
+        for r in part.get("table") or []:
+            before[(name, r["figure"])] = r.get("value")
+    was = f"previous run ({(previous or {}).get('commit') or 'unknown commit'})"
+    print(f"| part | figure | value | unit | floor or baseline (same run) | ratio | target | met "
+          f"| {was} |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     for name, part in results["parts"].items():
         try:
-            rows = rows_of(name, part)
+            rows = part.get("table") or rows_of(name, part)
         except (KeyError, TypeError, ZeroDivisionError) as e:
-            print(f"| {name}: figures not in the expected form ({e}) | | | | |")
+            print(f"| {name} | figures not in the expected form ({e}) | | | | | | |")
             continue
-        for fig, med, p99, unit, target in rows:
-            f = lambda v: "" if v is None else f"{v:.3g}"  # noqa: E731
-            print(f"| {fig} | {f(med)} | {f(p99)} | {unit} | {target} |")
+        for r in rows:
+            base = ""
+            if r.get("baseline") is not None:
+                base = f"{_fmt(r['baseline'])} ({r.get('baseline_label', '')})"
+            ratio = "" if r.get("ratio") is None else f"{r['ratio']:.2f}×"
+            prev = _fmt(before.get((name, r["figure"])))
+            print(f"| {name} | {r['figure']} | {_fmt(r['value'])} | {r.get('unit', '')} | {base} "
+                  f"| {ratio} | {r.get('target', '')} | {_fmt(r.get('met'))} | {prev} |")  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -107,8 +136,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", action="append", choices=sorted(PARTS))
     ap.add_argument("--out", type=Path, default=ROOT / "bench-results.json")
     args = ap.parse_args(argv)
-    results: dict[str, object] = {
+    previous = _previous(args.out)
+    results: dict[str, Any] = {
         "when": datetime.now(UTC).isoformat(),
+        "commit": _commit(),
         "machine": {
             "cpus": os.cpu_count(),
             "platform": platform.platform(),
@@ -131,12 +162,16 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name}: exit code {rc}")
             status = 1
             continue
-        results["parts"][name] = json.loads(out.read_text())
+        results["parts"][name] = part = json.loads(out.read_text())
+        part["table"] = rows_of(name, part)
         out.unlink()
         print()
+    if previous is not None and args.only:  # a partial run keeps the other parts' figures
+        for name, part in previous.get("parts", {}).items():
+            results["parts"].setdefault(name, part)
     args.out.write_text(json.dumps(results, indent=2))
     print("## all benchmarks")
-    print_table(results)
+    print_table(results, previous)
     print(f"\nfigures written to {args.out}")
     return status
 
