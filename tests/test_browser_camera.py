@@ -5,6 +5,7 @@ One test drives the real page in Debian's Chromium with a fake camera fed by the
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import statistics
@@ -239,6 +240,9 @@ def test_episode_records_browser_poses(browser_controller, imported_db, person_j
     acked: list[np.ndarray] = []
     latencies: list[float] = []
     failures: list[str] = []
+    # (sent, answered) per frame, on this process's clock: a frame's pose is the newest from
+    # about when its ack comes until the next frame's ack comes.
+    frame_times: list[tuple[float, float]] = []
     stop = threading.Event()
 
     def stream(ws) -> None:
@@ -246,6 +250,7 @@ def test_episode_records_browser_poses(browser_controller, imported_db, person_j
         while not stop.is_set():
             t0 = time.perf_counter()
             a, _ = _send(ws, person_jpeg)
+            frame_times.append((t0, time.perf_counter()))
             if not a["ok"]:
                 failures.append(json.dumps(a))
             else:
@@ -268,6 +273,8 @@ def test_episode_records_browser_poses(browser_controller, imported_db, person_j
         while (stopped_at := httpx.get(base + "/state").json()["step"] or 0) < steps // 2:
             time.sleep(0.01)
         stop.set()
+        # The step when the last frame was sent is at most this (read after the stop).
+        stopped_by = httpx.get(base + "/state").json()["step"] or steps
         sender.join(timeout=10)
         deadline = time.monotonic() + 15
         while httpx.get(base + "/state").json()["running"]:
@@ -280,17 +287,25 @@ def test_episode_records_browser_poses(browser_controller, imported_db, person_j
         ).all()
     assert [t for t, _ in rows] == list(range(steps))
     recorded = [None if o is None else np.asarray(o) for _, o in rows]
-    # While frames arrive every step has a pose, and it is one the page was sent.
+    # While frames arrive a step has no pose only while the newest pose is older than
+    # max_age_s, which happens only when the next frame's ack came more than max_age_s after
+    # the previous frame was sent (a loaded machine: the estimate took that long). Each such
+    # stale interval may cost its length in steps plus one at each edge; on an idle machine
+    # there are none, and every step has a pose. A recorded pose is always one the page sent.
+    stale = [b[1] - a[0] - MAX_AGE_S for a, b in itertools.pairwise(frame_times)]
+    allowed = sum(int(np.ceil(x / period)) + 2 for x in stale if x > 0)
+    missing = [k for k in range(stopped_at - 1) if recorded[k] is None]
+    assert len(missing) <= allowed, (missing, [round(x, 3) for x in stale if x > 0])
     for k in range(stopped_at - 1):
-        assert recorded[k] is not None, k
-        assert min(np.abs(recorded[k] - a).max() for a in acked) < 1e-12
+        if recorded[k] is not None:
+            assert min(np.abs(recorded[k] - a).max() for a in acked) < 1e-12
     # After the last frame a pose lasts max_age_s (plus the steps /state took to notice), never
     # to the end of the episode.
     last_pose = max(k for k, o in enumerate(recorded) if o is not None)
-    assert last_pose <= stopped_at + int(np.ceil(MAX_AGE_S / period)) + 2
+    assert last_pose <= stopped_by + int(np.ceil(MAX_AGE_S / period)) + 2
     assert all(o is None for o in recorded[last_pose + 1 :]) and last_pose < steps - 1
     st = httpx.get(base + "/state").json()
-    assert st["last_episode"]["no_pose_steps"] == steps - (last_pose + 1)
+    assert st["last_episode"]["no_pose_steps"] == sum(o is None for o in recorded)
     print(f"\nper-frame latency (receive → estimate → ack), {len(latencies)} frames during an "
           f"episode: p50 {statistics.median(latencies):.1f} ms, "
           f"p99 {np.percentile(latencies, 99):.1f} ms")  # fmt: skip
