@@ -248,6 +248,31 @@ def test_stacked_equals_reference():
     np.testing.assert_allclose(s32.loss_curve, r32.loss_curve, rtol=1e-5)
 
 
+def test_stacked_equals_reference_three_sizes_six_models():
+    """Six models in two worker threads of three stacked models each, as in the three-seed
+    reproduction, over three data sets of 5, 2 and 1 batches per epoch, so the Adam calls of
+    an epoch cover three different sets of models. Also a depth (two hidden layers) and a mean
+    head (unsquashed) other than the default. Each equals the textbook loop in float64."""
+    sets = [
+        build_dataset(synthetic_episodes(5, 20), name="five"),  # 295 samples
+        build_dataset(synthetic_episodes(2, 21), name="two"),  # 118 samples
+        build_dataset(synthetic_episodes(1, 22), name="one"),  # 59 samples
+    ]
+    pc = PolicyConfig(hidden=(48, 40), squash_means=False)
+    cfg = TrainConfig(epochs=3, dtype="float64", workers=2, policy=pc)
+    stacked = train_policies(sets, [1, 2], cfg)
+    assert [(p.dataset_name, p.seed) for p in stacked] == [
+        (name, seed) for name in ("five", "two", "one") for seed in (1, 2)
+    ]
+    assert {p.metadata["worker_threads"] for p in stacked} == {2}
+    for tp in stacked:
+        ds = next(d for d in sets if d.name == tp.dataset_name)
+        ref = train_reference(ds, tp.seed, cfg)
+        diff = (ref.policy.model.flat - tp.policy.model.flat).abs().max().item()
+        assert diff < 1e-10, (tp.dataset_name, tp.seed, diff)
+        np.testing.assert_allclose(tp.loss_curve, ref.loss_curve, rtol=1e-10)
+
+
 def test_cancellation_stops_between_epochs():
     ds = build_dataset(synthetic_episodes(2, 4))
     calls: list[int] = []

@@ -17,33 +17,42 @@ Speed (notes/dependencies.md: at this size per-update overhead dominates, ~80 s 
 plain loop). :func:`train_policies` trains every (dataset, seed) combination as ONE stacked model
 without changing any model's mathematics:
 
-* every layer is a (K, in, out) tensor and the forward pass is ``torch.baddbmm`` over the
-  leading model dimension; the whole training data sits in one tensor and each model draws its
-  own batches by index (one ``index_select`` per step);
+* layer l of all K models is one (K, in + 1, out) tensor, W with its bias as the last row, and
+  every layer's input carries a ones column, so the forward pass is one ``torch.bmm`` per layer
+  over the model dimension and the bias gradient comes out of the weight-gradient matmul; the
+  whole training data sits in one tensor and each model draws its own batches by index;
 * the backward pass is written out by hand (it is a 4-layer MLP), which avoids autograd's
   per-op bookkeeping; :func:`train_reference` is the plain autograd + ``torch.optim.Adam`` loop,
   and the tests show both give the same weights;
-* all parameters of model k are row k of one (K, P) buffer, so one fused Adam call
-  (``torch._fused_adam_``, the kernel behind ``torch.optim.Adam(fused=True)``) updates every
-  model. Adam and its weight decay are elementwise and each model keeps its own step
-  counter, so this is K independent Adam optimisers. Each model's loss is its own batch mean
-  and its gradient touches only its own row, so gradients never mix;
+* one fused Adam call per step (``torch._fused_adam_``, the kernel behind
+  ``torch.optim.Adam(fused=True)``) updates every model. Adam and its weight decay are
+  elementwise and each model keeps its own step counter, so this is K independent Adam
+  optimisers. Each model's loss is its own batch mean and its gradient touches only its own
+  slice, so gradients never mix;
 * datasets of different sizes: model k has ceil(N_k / B) batches per epoch. A step in which a
   model has a short batch pads it with rows of weight 0 (their gradient is exactly 0, and the
   mean divides by the real count), and a step in which a model has no batch left leaves it out
   of the Adam call, so its moments and bias correction do not move;
-* ``workers`` threads each train a share of the models (each share is itself stacked); torch
-  releases the GIL inside its kernels, so on this 2-core machine two shares run side by side.
-  Every worker thread uses one intra-op thread and flushes denormals to zero: without that the
-  weight decay drives weights into denormal floats and updates get several times slower
-  (measured: docs/measurements.md).
+* an epoch's steps run inside one TorchScript function (:func:`_epoch_steps`) on preallocated
+  buffers: no Python, no allocation of note and no GIL between the kernels of a step;
+* ``workers`` threads each train a share of the models (each share is itself stacked); with the
+  GIL released for the whole epoch they run truly side by side, one per core. Every worker
+  thread uses one intra-op thread and flushes denormals to zero: without that the weight decay
+  drives weights into denormal floats and updates get several times slower (measured:
+  docs/measurements.md).
+
+The matmuls are float32 (or float64 for the tests); bf16 matmuls are not used, since their
+rounding (8 bits of mantissa) is far outside the tolerance of the proof against the textbook
+loop.
 """
 
 from __future__ import annotations
 
 import math
 import os
+import threading
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -185,6 +194,119 @@ def _check_dataset(ds: BCDataset, config: TrainConfig) -> None:
         raise ValueError(f"dataset {ds.name!r} is empty")
 
 
+def _epoch_steps(
+    x_all: torch.Tensor,
+    a_all: torch.Tensor,
+    idx: list[torch.Tensor],
+    scale: list[torch.Tensor],
+    mask: list[torch.Tensor],
+    pattern: list[int],
+    weights: list[torch.Tensor],
+    weights_t: list[torch.Tensor],
+    grads: list[torch.Tensor],
+    inputs: list[torch.Tensor],
+    inputs_t: list[torch.Tensor],
+    relu_out: list[torch.Tensor],
+    pre: list[torch.Tensor],
+    dh: list[torch.Tensor],
+    bufs: list[torch.Tensor],
+    head_a: torch.Tensor,
+    head_c: torch.Tensor,
+    squash: bool,
+    set_params: list[list[torch.Tensor]],
+    set_grads: list[list[torch.Tensor]],
+    set_avgs: list[list[torch.Tensor]],
+    set_sqs: list[list[torch.Tensor]],
+    set_steps: list[list[torch.Tensor]],
+    set_increments: list[torch.Tensor],
+    step_counts: torch.Tensor,
+    lr: float,
+    beta1: float,
+    beta2: float,
+    weight_decay: float,
+    eps: float,
+) -> None:
+    """One epoch of K stacked models: every step's forward, backward and Adam update.
+
+    Compiled with TorchScript (:func:`_compiled_epoch`): the loop then runs without the GIL, so
+    worker threads train side by side, and without Python's per-op argument parsing. Every
+    tensor it writes is a preallocated buffer or a view made once by :class:`_StackedGroup`, so
+    a step is kernels only. ``bufs``: x rows, action rows and their (K, B, ·) view, last-layer
+    output, tanh, heads (μ | log σ), their μ and log σ views, 1/σ, residual r, output gradient
+    and its μ and log σ views, tanh′, ones (act_dim), per-row loss accumulator.
+    """
+    xb, ab_rows, ab, out, t, y, mu, log_std, inv_std, r, g, g_mu, g_ls, dtanh, ones, loss_acc = bufs
+    n_layers = len(weights)
+    for j in range(len(idx)):
+        ix = idx[j]
+        sc = scale[j]
+        torch.index_select(x_all, 0, ix, out=xb)
+        torch.index_select(a_all, 0, ix, out=ab_rows)
+        # Inputs carry a ones column and weights their bias as the last row: z = [h, 1] @ [W; b].
+        for li in range(n_layers - 1):
+            torch.bmm(inputs[li], weights[li], out=pre[li])
+            torch.clamp_min(pre[li], 0.0, out=relu_out[li])
+        torch.bmm(inputs[n_layers - 1], weights[n_layers - 1], out=out)
+        torch.tanh(out, out=t)
+        torch.addcmul(head_c, t, head_a, out=y)  # squashed μ | log σ
+        if not squash:
+            mu.copy_(out[:, :, : mu.shape[2]])
+        torch.neg(log_std, out=inv_std).exp_()
+        torch.sub(mu, ab, out=r).mul_(inv_std)  # r = (μ − a)/σ
+        torch.mul(r, r, out=g_ls)
+        # Per-sample NLL without its constant, summed over the epoch's real rows (the curve).
+        loss_acc.addcmul_(torch.add(log_std, g_ls, alpha=0.5), mask[j])
+        # ∂nll/∂μ = r/σ, ∂nll/∂log σ = 1 − r², then through the tanh heads (tanh′ = 1 − t²) and
+        # the heads' constant factors times the batch-mean weight (scale).
+        torch.mul(r, inv_std, out=g_mu)
+        torch.sub(ones, g_ls, out=g_ls)
+        torch.addcmul(sc, sc, t * t, value=-1.0, out=dtanh)
+        if not squash:
+            dtanh[:, :, : mu.shape[2]] = sc[:, :, : mu.shape[2]]
+        grad = g.mul_(dtanh)
+        for li in range(n_layers - 1, -1, -1):
+            torch.bmm(inputs_t[li], grad, out=grads[li])
+            if li > 0:
+                torch.bmm(grad, weights_t[li], out=dh[li - 1])
+                # ReLU′: 1 where the pre-activation is > 0.
+                grad = torch.ops.aten.threshold_backward(
+                    dh[li - 1], pre[li - 1], 0.0, grad_input=dh[li - 1]
+                )
+        q = pattern[j]
+        step_counts.add_(set_increments[q])
+        torch._fused_adam_(
+            set_params[q],
+            set_grads[q],
+            set_avgs[q],
+            set_sqs[q],
+            [],
+            set_steps[q],
+            lr=lr,
+            beta1=beta1,
+            beta2=beta2,
+            weight_decay=weight_decay,
+            eps=eps,
+            amsgrad=False,
+            maximize=False,
+        )
+
+
+_COMPILED: Any = None
+_COMPILE_LOCK = threading.Lock()
+
+
+def _compiled_epoch() -> Any:
+    """:func:`_epoch_steps` compiled once per process (TorchScript; torch warns that it is
+    deprecated in favour of torch.compile, which needs a C++ toolchain at run time)."""
+    global _COMPILED
+    with _COMPILE_LOCK:
+        if _COMPILED is None:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)
+                _COMPILED = torch.jit.script(_epoch_steps)
+    return _COMPILED
+
+
 class _StackedGroup:
     """K models trained in lock-step: one stacked forward/backward and one Adam call per step."""
 
@@ -193,6 +315,7 @@ class _StackedGroup:
         datasets: Sequence[BCDataset],
         members: Sequence[tuple[int, int]],  # (dataset index, seed) per model
         config: TrainConfig,
+        compiled: bool = True,
     ) -> None:
         pc = config.policy
         dt = config.torch_dtype
@@ -201,14 +324,17 @@ class _StackedGroup:
         self.k = k = len(members)
         b = config.batch_size
         used = sorted({d for d, _ in members})
-        # One tensor with each used dataset once, standardised by its own statistics.
+        # One tensor with each used dataset once, standardised by its own statistics, plus the
+        # ones column that multiplies the first layer's bias.
         xs, acts, self.offset, self.stats = [], [], {}, {}
         row = 0
         for d in used:
             ds = datasets[d]
             mean, std = normalisation_stats(ds.states, pc.min_std, dt)
             self.stats[d] = (mean, std)
-            xs.append((ds.states.to(dt) - mean) / std)
+            xs.append(
+                torch.cat([(ds.states.to(dt) - mean) / std, torch.ones(len(ds), 1, dtype=dt)], 1)
+            )
             acts.append(ds.actions.to(dt))
             self.offset[d] = row
             row += len(ds)
@@ -218,39 +344,93 @@ class _StackedGroup:
         self.n_batches = [math.ceil(n / b) for n in self.n]
         self.steps_per_epoch = max(self.n_batches)
         self.shufflers = [torch.Generator().manual_seed(split_seed(s)[1]) for _, s in members]
-        layers = [init_layers(split_seed(s)[0], pc.layer_sizes, dt) for _, s in members]
+        sizes = pc.layer_sizes
+        shapes = list(zip(sizes[:-1], sizes[1:], strict=True))
+        n_layers = len(shapes)
+        per_model = [init_layers(split_seed(s)[0], sizes, dt) for _, s in members]
+        # Layer-major: layer l of all K models is one (K, in + 1, out) tensor, W with the bias as
+        # its last row, which is also the layout of that layer's block in a model's flat vector.
+        self.weights = [
+            torch.stack([torch.cat([pm[li][0], pm[li][1][None]]) for pm in per_model])
+            for li in range(n_layers)
+        ]
+        self.grads = [torch.zeros_like(w) for w in self.weights]
+        exp_avg = [torch.zeros_like(w) for w in self.weights]
+        exp_avg_sq = [torch.zeros_like(w) for w in self.weights]
+        self.step_counts = torch.zeros(k, dtype=dt)
+        self.weights_t = [w[:, :-1, :].transpose(1, 2) for w in self.weights]
+        self.inputs = [torch.ones(k, b, n_in + 1, dtype=dt) for n_in, _ in shapes]
+        self.inputs_t = [h.transpose(1, 2) for h in self.inputs]
+        self.relu_out = [self.inputs[li + 1][:, :, :-1] for li in range(n_layers - 1)]
+        self.pre = [torch.empty(k, b, n_out, dtype=dt) for _, n_out in shapes[:-1]]
+        self.dh = [torch.empty(k, b, n_out, dtype=dt) for _, n_out in shapes[:-1]]
+        na = pc.act_dim
+        y = torch.empty(k, b, 2 * na, dtype=dt)
+        g = torch.empty(k, b, 2 * na, dtype=dt)
+        self.loss_acc = torch.zeros(k, b, na, dtype=dt)
+        ab = torch.empty(k, b, na, dtype=dt)
+        self.bufs = [
+            self.inputs[0].view(k * b, -1),
+            ab.view(k * b, na),
+            ab,
+            torch.empty(k, b, 2 * na, dtype=dt),
+            torch.empty(k, b, 2 * na, dtype=dt),
+            y,
+            y[:, :, :na],
+            y[:, :, na:],
+            torch.empty(k, b, na, dtype=dt),
+            torch.empty(k, b, na, dtype=dt),
+            g,
+            g[:, :, :na],
+            g[:, :, na:],
+            torch.empty(k, b, 2 * na, dtype=dt),
+            torch.ones(k, b, na, dtype=dt),
+            self.loss_acc,
+        ]
+        self.hc = hc = HeadConstants.of(pc, dt)
+        lsh = torch.full((na,), hc.log_std_half, dtype=dt)
+        self.head_a = torch.cat([hc.half_range, lsh])
+        self.head_c = torch.cat(
+            [hc.centre, torch.full((na,), hc.log_std_lo + hc.log_std_half, dtype=dt)]
+        )
+        # The heads' constant chain-rule factors (∂μ/∂tanh, ∂log σ/∂tanh), per output.
+        self.head_scale = torch.cat([hc.half_range if hc.squash else torch.ones(na, dtype=dt), lsh])
+        # One Adam call per step over the models that have a batch in it. The distinct sets of
+        # such models (all of them; at the end of an epoch only those of the larger data sets)
+        # and their tensor lists are built here, once: TorchScript drops in-place foreach/fused
+        # calls on a list built inside the compiled function (seen with torch 2.13), while
+        # lists passed in are updated.
+        sets: list[tuple[int, ...]] = []
+        self.pattern: list[int] = []
+        for j in range(self.steps_per_epoch):
+            act = tuple(i for i in range(k) if j < self.n_batches[i])
+            if act not in sets:
+                sets.append(act)
+            self.pattern.append(sets.index(act))
+
+        def per_set(layers: list[torch.Tensor]) -> list[list[torch.Tensor]]:
+            return [[t[m] for m in act for t in layers] for act in sets]
+
+        self.set_params = per_set(self.weights)
+        self.set_grads = per_set(self.grads)
+        self.set_avgs = per_set(exp_avg)
+        self.set_sqs = per_set(exp_avg_sq)
+        # Adam reads each tensor's step count; model m's count is element m of step_counts.
+        self.set_steps = [
+            [self.step_counts[m] for m in act for _ in range(n_layers)] for act in sets
+        ]
+        self.set_increments = [
+            torch.tensor([1.0 if m in act else 0.0 for m in range(k)], dtype=dt) for act in sets
+        ]
         means = torch.stack([self.stats[d][0] for d, _ in members])
         stds = torch.stack([self.stats[d][1] for d, _ in members])
-        self.model = StackedGaussianMLP.from_layers(pc, layers, means, stds)
-        m = self.model
-        self.grad = torch.zeros_like(m.flat)
-        self.gw, self.gb = m.views(self.grad)
-        self.exp_avg = torch.zeros_like(m.flat)
-        self.exp_avg_sq = torch.zeros_like(m.flat)
-        self.adam_steps = [torch.tensor(0.0, dtype=dt) for _ in range(k)]
-        self.rows = [m.flat[i] for i in range(k)]
-        self.grad_rows = [self.grad[i] for i in range(k)]
-        self.avg_rows = [self.exp_avg[i] for i in range(k)]
-        self.sq_rows = [self.exp_avg_sq[i] for i in range(k)]
-        # Preallocated activations: the step allocates almost nothing.
-        self.xb = torch.empty(k, b, pc.obs_dim, dtype=dt)
-        self.ab = torch.empty(k, b, pc.act_dim, dtype=dt)
-        self.hs = [torch.empty(k, b, h, dtype=dt) for h in pc.hidden]
-        self.out = torch.empty(k, b, 2 * pc.act_dim, dtype=dt)
-        self.ones_out = torch.ones(k, b, 2 * pc.act_dim, dtype=dt)
-        self.loss_acc = torch.zeros(k, b, pc.act_dim, dtype=dt)
-        hc = self.model.hc
-        self.head_scale = torch.cat(
-            [
-                hc.half_range if hc.squash else torch.ones(pc.act_dim, dtype=dt),
-                torch.full((pc.act_dim,), hc.log_std_half, dtype=dt),
-            ]
-        )
+        self.obs_mean, self.obs_std = means, stds
         self.losses: list[list[float]] = [[] for _ in range(k)]
+        self.epoch_fn: Callable[..., None] = _compiled_epoch() if compiled else _epoch_steps
 
-    def _epoch_plan(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[list[int]]]:
-        """This epoch's batches: row indices (S, K·B), gradient scales (S, K, B, 2·act_dim),
-        real-row masks (S, K, B, 1) and the models that have a batch at each step."""
+    def _epoch_plan(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """This epoch's batches: row indices (S, K·B), gradient scales (S, K, B, 2·act_dim) and
+        real-row masks (S, K, B, 1)."""
         b, k, s = self.config.batch_size, self.k, self.steps_per_epoch
         idx = torch.zeros(s, k, b, dtype=torch.int64)
         w = torch.zeros(s, k, b, 1, dtype=self.config.torch_dtype)
@@ -265,97 +445,61 @@ class _StackedGroup:
                 idx[n // b, i, :rest] = perm[full:]
                 idx[n // b, i, rest:] = perm[0]  # any valid row; its weight is 0
                 w[n // b, i, :rest] = 1.0 / rest
-        active = [[i for i in range(k) if j < self.n_batches[i]] for j in range(s)]
         # The batch-mean weight times the heads' constant chain-rule factors, per output.
-        return idx.view(s, k * b), w * self.head_scale, (w > 0).to(w.dtype), active
-
-    def _step(
-        self, ix: torch.Tensor, scale: torch.Tensor, mask: torch.Tensor, active: list[int]
-    ) -> None:
-        m, hc = self.model, self.model.hc
-        k, b = self.k, self.config.batch_size
-        na = self.config.policy.act_dim
-        torch.index_select(self.x_all, 0, ix, out=self.xb.view(k * b, -1))
-        torch.index_select(self.a_all, 0, ix, out=self.ab.view(k * b, -1))
-        h = self.xb
-        for li, hbuf in enumerate(self.hs):
-            torch.baddbmm(m.biases[li], h, m.weights[li], out=hbuf)
-            hbuf.relu_()
-            h = hbuf
-        torch.baddbmm(m.biases[-1], h, m.weights[-1], out=self.out)
-        t = torch.tanh(self.out)
-        mu = (
-            torch.addcmul(hc.centre, t[..., :na], hc.half_range)
-            if hc.squash
-            else self.out[..., :na]
-        )
-        log_std = t[..., na:].mul(hc.log_std_half).add_(hc.log_std_lo + hc.log_std_half)
-        inv_std = log_std.neg().exp_()
-        r = (mu - self.ab).mul_(inv_std)  # r = (μ − a)/σ
-        r2 = r * r
-        # Per-sample NLL (without its constant) summed over the epoch's real rows, for the curve.
-        self.loss_acc.addcmul_(torch.add(log_std, r2, alpha=0.5), mask)
-        # ∂nll/∂μ = r/σ and ∂nll/∂logσ = 1 − r²; then through the tanh heads.
-        g = torch.cat([r.mul_(inv_std), r2.neg_().add_(1.0)], dim=-1)
-        dtanh = torch.addcmul(self.ones_out, t, t, value=-1.0)
-        if not hc.squash:
-            dtanh[..., :na] = 1.0
-        g.mul_(dtanh).mul_(scale)
-        last = len(self.hs)
-        for li in range(last, -1, -1):
-            h_in = self.hs[li - 1] if li > 0 else self.xb
-            torch.bmm(h_in.transpose(1, 2), g, out=self.gw[li])
-            torch.sum(g, dim=1, keepdim=True, out=self.gb[li])
-            if li > 0:
-                dh = torch.bmm(g, m.weights[li].transpose(1, 2))
-                # ReLU′: h_in = relu(z) is > 0 exactly where z > 0.
-                g = torch.ops.aten.threshold_backward(dh, h_in, 0.0)
-        self._adam(active)
-
-    def _adam(self, active: list[int]) -> None:
-        c = self.config
-        sel: tuple[list[torch.Tensor], ...]
-        if len(active) == self.k:
-            sel = (self.rows, self.grad_rows, self.avg_rows, self.sq_rows, self.adam_steps)
-        else:
-            sel = tuple(
-                [lst[i] for i in active]
-                for lst in (self.rows, self.grad_rows, self.avg_rows, self.sq_rows, self.adam_steps)
-            )
-        if not sel[0]:
-            return
-        # The kernel of torch.optim.Adam(fused=True), called directly: the functional wrapper's
-        # per-call grouping costs more than the update itself at this size.
-        torch._foreach_add_(sel[4], 1)
-        torch._fused_adam_(
-            sel[0],
-            sel[1],
-            sel[2],
-            sel[3],
-            [],
-            sel[4],
-            lr=c.lr,
-            beta1=c.betas[0],
-            beta2=c.betas[1],
-            weight_decay=c.weight_decay,
-            eps=c.eps,
-            amsgrad=False,
-            maximize=False,
-        )
+        return idx.view(s, k * b), w * self.head_scale, (w > 0).to(w.dtype)
 
     def run_epoch(self) -> list[float]:
-        idx, scale, mask, active = self._epoch_plan()
-        k = self.k
+        c = self.config
+        idx, scale, mask = self._epoch_plan()
         self.loss_acc.zero_()
         with torch.no_grad():
-            for j in range(self.steps_per_epoch):
-                self._step(idx[j], scale[j], mask[j], active[j])
+            self.epoch_fn(
+                self.x_all,
+                self.a_all,
+                # Per-step tensors as lists: indexing a list in the compiled loop costs nothing,
+                # selecting from a tensor is an operator call.
+                idx.unbind(0),
+                scale.unbind(0),
+                mask.unbind(0),
+                self.pattern,
+                self.weights,
+                self.weights_t,
+                self.grads,
+                self.inputs,
+                self.inputs_t,
+                self.relu_out,
+                self.pre,
+                self.dh,
+                self.bufs,
+                self.head_a,
+                self.head_c,
+                self.hc.squash,
+                self.set_params,
+                self.set_grads,
+                self.set_avgs,
+                self.set_sqs,
+                self.set_steps,
+                self.set_increments,
+                self.step_counts,
+                c.lr,
+                c.betas[0],
+                c.betas[1],
+                c.weight_decay,
+                c.eps,
+            )
         total = self.loss_acc.double().sum((1, 2))
-        const = 0.5 * math.log(2 * math.pi) * self.config.policy.act_dim
-        epoch = [float(total[i]) / self.n[i] + const for i in range(k)]
-        for i in range(k):
+        const = 0.5 * math.log(2 * math.pi) * c.policy.act_dim
+        epoch = [float(total[i]) / self.n[i] + const for i in range(self.k)]
+        for i in range(self.k):
             self.losses[i].append(epoch[i])
         return epoch
+
+    def model(self, m: int) -> StackedGaussianMLP:
+        """Model m as it stands, as a K = 1 policy model."""
+        flat = torch.cat([w[m].reshape(-1) for w in self.weights])
+        return StackedGaussianMLP(
+            self.config.policy, flat[None], self.obs_mean[m : m + 1], self.obs_std[m : m + 1]
+        )
 
 
 def _assign(members: list[tuple[int, int]], sizes: list[int], workers: int) -> list[list[int]]:
@@ -437,7 +581,7 @@ def train_policies(
                 len(plan),
             )
             out[i] = TrainedPolicy(
-                LoadedPolicy(grp.model.select(pos), meta),
+                LoadedPolicy(grp.model(pos), meta),
                 datasets[d].name,
                 seed,
                 list(grp.losses[pos]),
