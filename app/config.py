@@ -10,6 +10,7 @@ import os
 import secrets
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -112,6 +113,13 @@ class Settings(BaseSettings):
         ),
     )
     log_level: str = Field("info", description="debug | info | warning | error")
+    pose_model: Literal["lite", "full", "heavy"] = Field(
+        "full",
+        description=(
+            "pose model the controller loads for --pose camera, video and browser: "
+            "build/pose_landmarker_<name>.task, built by scripts/build_pose_model.py --model NAME"
+        ),
+    )
 
     @model_validator(mode="after")
     def _refuse_dev_defaults(self) -> Settings:

@@ -1,18 +1,29 @@
-"""Benchmark of the control loop: per-stage timing (p50, p99) in real time.
+"""Benchmark of the control loop and the camera-to-robot path, each figure beside its floor.
 
 (a) replayed published poses + simulated performer (moved by hand from the recorded joints) +
-    simulated puppet, mode wizard_of_oz;
-(b) a video file (written here from skimage.data.astronaut() frames with cv2.VideoWriter) +
-    MediaPipe (build/pose_landmarker_full.task) + simulated puppet + a BC policy trained for a
-    couple of epochs on the published natural episodes (its latency does not depend on training);
+    simulated puppet, mode wizard_of_oz: the loop without a pose model (jitter baseline);
+(b0) a video file (written here from skimage.data.astronaut() frames with cv2.VideoWriter) +
+    MediaPipe in the loop's own step (``VideoPoseInput``, the path before issue 17) + simulated
+    puppet + a BC policy trained for a couple of epochs (its latency does not depend on training);
+(b) the same with capture and pose in their own thread (``ThreadedVideoPoseInput``): the step
+    takes the newest pose; frame→command runs from that pose's frame capture to the command;
 (c) as (a), in mode diversion:RBF-3, the heaviest transform (a small inverse-kinematics solve
-    per step while the arm is away from home; "policy" is the transform's time).
+    per step while the arm is away from home; "policy" is the transform's time);
+(d) the pose models and MediaPipe options on the same frames, interleaved frame by frame so
+    that the machine's load falls on all alike: latency of each, and the distance of its
+    right wrist / elbow world positions from the Full model's (VIDEO mode, 640x480) in cm.
+    Lite and Heavy are measured when their bundles are built (build_pose_model.py --model).
+    MediaPipe 1.2.3 exposes no thread setting (BaseOptions holds only the model and the
+    delegate), so the options measured are the running mode and the input size; the process
+    CPU time per estimate is printed beside its wall time, which shows how many cores it uses.
+    The pose-thread settings (lead quantile, niceness) are measured in (b) (--thread-variants).
 
-Targets: p99 frame→command (capture + pose + policy + send) ≤ 33 ms; period jitter (start of a
-step minus its deadline) p99 ≤ 5 ms. Other processes on the machine slow every figure here; the
-load average is printed with them.
+Targets (issue 17): frame→command p99 ≤ 25 ms with the Full model, the floor being the pose
+latency alone in the same run; period jitter (start of a step minus its deadline) p99 ≤ 5 ms.
+Other processes on the machine slow every figure here; the load average is printed with them.
 
-    .venv/bin/python scripts/bench_controller.py [--steps 200] [--data DIR] [--json OUT]
+    .venv/bin/python scripts/bench_controller.py [--steps 200] [--frames 150] [--data DIR]
+        [--json OUT]
 """
 
 from __future__ import annotations
@@ -22,7 +33,9 @@ import json
 import os
 import sys
 import tempfile
+import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -33,15 +46,23 @@ from app.controller.loop import (  # noqa: E402
     LoopConfig,
     ReplayPoseInput,
     ReplayWizard,
+    ThreadedVideoPoseInput,
     VideoPoseInput,
 )
 from app.controller.modes import DiversionMode, FollowMode, PolicyMode  # noqa: E402
+from app.controller.pose import (  # noqa: E402
+    POSE_MODELS,
+    PoseEstimator,
+    PoseModelError,
+    check_pose_model,
+    model_path_for,
+)
 from app.controller.robot import MonotonicClock  # noqa: E402
 from app.controller.sim_pepper import SimulatedPepper  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "datasets" / "process-oriented-framework" / "data"
-TARGET_FRAME_TO_COMMAND_MS = 33.0
+TARGET_FRAME_TO_COMMAND_MS = 25.0
 TARGET_JITTER_MS = 5.0
 
 
@@ -60,6 +81,20 @@ def write_video(path: Path, frames: int = 60, fps: float = 20.0) -> Path:
     return path
 
 
+def read_frames(path: Path) -> list[np.ndarray]:
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    frames = []
+    while True:
+        ok, bgr = cap.read()
+        if not ok:
+            break
+        frames.append(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+    cap.release()
+    return frames
+
+
 def tiny_policy(data_dir: Path, epochs: int):
     from app.bc import build_dataset, train_policies
     from app.bc.train import TrainConfig
@@ -71,28 +106,113 @@ def tiny_policy(data_dir: Path, epochs: int):
     return train_policies([ds], [0], TrainConfig(epochs=epochs))[0].policy
 
 
+def stats(v: list[float] | np.ndarray) -> dict[str, float]:
+    a = np.asarray(v, dtype=np.float64)
+    if not len(a):
+        return {"p50": float("nan"), "p99": float("nan"), "max": float("nan"), "n": 0}
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)),
+            "max": float(a.max()), "n": len(a)}  # fmt: skip
+
+
 def summarise(timings: list[dict[str, float]]) -> dict[str, dict[str, float]]:
+    """Per-stage p50/p99/max; frame_to_command over the steps whose command used a pose."""
     rows = {k: [t[k] for t in timings] for k in ("capture", "pose", "policy", "send", "total")}
-    rows["frame_to_command"] = [t["capture"] + t["pose"] + t["policy"] + t["send"] for t in timings]
+    rows["frame_to_command"] = [t["frame_to_command"] for t in timings if "frame_to_command" in t]
+    rows["age"] = [t["age"] for t in timings if "age" in t]
     rows["jitter"] = [abs(t["late"]) for t in timings]
-    return {
-        k: {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
-            "max": float(np.max(v))}
-        for k, v in rows.items()
-    }  # fmt: skip
+    return {k: stats(v) for k, v in rows.items() if v}
 
 
-def run(loop: ControlLoop, mode, steps: int) -> tuple[dict, int]:
+def run(loop: ControlLoop, mode, steps: int) -> tuple[dict, int, int]:
     loop.go_home()
     res = loop.run_episode(mode, None, steps=steps)
-    # Drop the first step: it pays one-off costs (first inference, first frame decode).
-    return summarise(res.timings[1:]), res.late_steps
+    # Drop the first steps: they pay one-off costs (first inference, first frame decode) and,
+    # for the pose thread, the schedule learning the loop's phase.
+    return summarise(res.timings[5:]), res.late_steps, res.no_pose_steps
+
+
+def compare_models(
+    frames: list[np.ndarray], variants: dict[str, dict[str, Any]], step_ms: int = 50
+) -> dict[str, dict[str, Any]]:
+    """Each variant over the same frames, interleaved; latency and distance from "full"."""
+    import cv2
+
+    ests = {name: PoseEstimator(v["path"], running_mode=v.get("mode", "video"))
+            for name, v in variants.items()}  # fmt: skip
+    lat: dict[str, list[float]] = {n: [] for n in variants}
+    # Process CPU time per estimate: nothing else of this process runs meanwhile, so it is the
+    # model's compute (all its threads), which other processes' load does not inflate as much.
+    cpu: dict[str, list[float]] = {n: [] for n in variants}
+    pts: dict[str, list[np.ndarray | None]] = {n: [] for n in variants}
+    try:
+        for k, rgb in enumerate(frames):
+            for name, v in variants.items():
+                img = rgb
+                if v.get("size"):
+                    img = cv2.resize(rgb, v["size"], interpolation=cv2.INTER_AREA)
+                t, c = time.perf_counter(), time.process_time()
+                s = ests[name].estimate(img, (k + 1) * step_ms)
+                lat[name].append((time.perf_counter() - t) * 1e3)
+                cpu[name].append((time.process_time() - c) * 1e3)
+                pts[name].append(np.r_[s.wrist, s.elbow] if s.ok else None)
+    finally:
+        for est in ests.values():
+            est.close()
+    out: dict[str, dict[str, Any]] = {}
+    ref = pts["full"]
+    for name in variants:
+        wrist, elbow = [], []
+        for a, b in zip(pts[name][5:], ref[5:], strict=True):
+            if a is not None and b is not None:
+                wrist.append(float(np.linalg.norm(a[:3] - b[:3])) * 100)
+                elbow.append(float(np.linalg.norm(a[3:] - b[3:])) * 100)
+        found = sum(p is not None for p in pts[name][5:])
+
+        def q(v: list[float], p: float) -> float:
+            return float(np.percentile(v, p)) if v else float("nan")
+
+        out[name] = {
+            "latency_ms": stats(lat[name][5:]),
+            "cpu_ms": stats(cpu[name][5:]),
+            "frames": len(frames) - 5, "found": found, "compared": len(wrist),
+            "wrist_cm": {"median": q(wrist, 50), "p95": q(wrist, 95)},
+            "elbow_cm": {"median": q(elbow, 50), "p95": q(elbow, 95)},
+        }  # fmt: skip
+    return out
+
+
+def row(figure: str, value: float, unit: str, baseline: float | None, label: str,
+        target: str = "", met: bool | None = None) -> dict[str, Any]:  # fmt: skip
+    ratio = value / baseline if baseline not in (None, 0) and np.isfinite(baseline) else None
+    return {"figure": figure, "value": value, "unit": unit, "baseline": baseline,
+            "baseline_label": label, "ratio": ratio, "target": target, "met": met}  # fmt: skip
+
+
+def parse_variants(text: str) -> list[tuple[float, int]]:
+    out = []
+    for part in text.split(","):
+        q, _, nice = part.partition(":")
+        out.append((float(q), int(nice or 0)))
+    return out
+
+
+def thread_count() -> int:
+    try:
+        return len(os.listdir("/proc/self/task"))
+    except OSError:
+        return -1
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--frames", type=int, default=150, help="frames per variant in (d)")
     p.add_argument("--epochs", type=int, default=2)
+    p.add_argument("--warmup-s", type=float, default=2.0, help="pose thread runs before (b)")
+    p.add_argument(
+        "--thread-variants", type=parse_variants, default=parse_variants("0.995:5,1:5,0.99:5,0.995:0"),
+        help="pose-thread runs (b) as LEAD_QUANTILE:NICE,...; the first is the default under test",
+    )  # fmt: skip
     p.add_argument("--data", type=Path, default=DATA)
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
@@ -105,6 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     clock = MonotonicClock()
     cfg = LoopConfig(steps=args.steps)
     results: dict[str, dict] = {}
+    late: dict[str, int] = {}
+    no_pose: dict[str, int] = {}
 
     puppet, performer = SimulatedPepper(clock=clock), SimulatedPepper(clock=clock)
     puppet.connect()
@@ -113,54 +235,149 @@ def main(argv: list[str] | None = None) -> int:
         puppet, ReplayPoseInput(np.tile(woz.arrays["observation"], (reps, 1))),
         ReplayWizard(performer, np.tile(woz.arrays["joints"], (reps, 1))), clock, cfg,
     )  # fmt: skip
-    results["a_replay_sim_woz"], late_a = run(loop, FollowMode(), args.steps)
+    a = "a_replay_sim_woz"
+    results[a], late[a], no_pose[a] = run(loop, FollowMode(), args.steps)
     loop.pose = ReplayPoseInput(np.tile(woz.arrays["observation"], (reps, 1)))
     loop.performer = ReplayWizard(performer, np.tile(woz.arrays["joints"], (reps, 1)))
-    results["c_replay_sim_diversion_rbf3"], late_c = run(loop, DiversionMode("RBF-3"), args.steps)
+    c = "c_replay_sim_diversion_rbf3"
+    results[c], late[c], no_pose[c] = run(loop, DiversionMode("RBF-3"), args.steps)
 
     policy = tiny_policy(args.data, args.epochs)
+    pose_latency: dict[str, float] = {}
+    threads: dict[str, int] = {"before_pose": thread_count()}
     with tempfile.TemporaryDirectory() as tmp:
         video = write_video(Path(tmp) / "astronaut.avi")
-        pose = VideoPoseInput(str(video))
+        b0 = "b0_video_mediapipe_in_step_sim_bc"
+        sync = VideoPoseInput(str(video))
+        threads["one_landmarker"] = thread_count()
         puppet_b = SimulatedPepper(clock=clock)
         puppet_b.connect()
-        loop_b = ControlLoop(puppet_b, pose, None, clock, cfg)
         try:
-            results["b_video_mediapipe_sim_bc"], late_b = run(
-                loop_b, PolicyMode(policy, None), args.steps
+            results[b0], late[b0], no_pose[b0] = run(
+                ControlLoop(puppet_b, sync, None, clock, cfg), PolicyMode(policy, None), args.steps
             )
         finally:
-            pose.close()
+            sync.close()
+        b = "b_video_mediapipe_thread_sim_bc"
+        leads: dict[str, float] = {}
+        for i, (quantile, nice) in enumerate(args.thread_variants):
+            name = b if i == 0 else f"{b}_q{quantile:g}_nice{nice}"
+            threaded = ThreadedVideoPoseInput(
+                str(video), clock=clock, window=args.steps + 100, lead_quantile=quantile,
+                nice=nice,
+            )  # fmt: skip
+            threads["pose_thread"] = thread_count()
+            # The controller starts its pose thread at start-up, long before an episode: let
+            # this one learn the latencies it schedules by first, as there.
+            time.sleep(args.warmup_s)
+            try:
+                results[name], late[name], no_pose[name] = run(
+                    ControlLoop(puppet_b, threaded, None, clock, cfg),
+                    PolicyMode(policy, None),
+                    args.steps,
+                )
+                # The floor: capture→pose latency of the same thread in the same run.
+                results[name]["pose_latency"] = stats(list(threaded.latencies_ms)[5:])
+                leads[name] = threaded.lead_s() * 1e3
+            finally:
+                threaded.close()
+        pose_latency = results[b]["pose_latency"]
+
+        frames = read_frames(video)
+        frames = [frames[k % len(frames)] for k in range(args.frames)]
+        full = model_path_for("full")
+        variants: dict[str, dict[str, Any]] = {"full": {"path": full}}
+        missing: dict[str, str] = {}
+        for name in POSE_MODELS:
+            if name == "full":
+                continue
+            try:
+                check_pose_model(model_path_for(name))
+                variants[name] = {"path": model_path_for(name)}
+            except PoseModelError as e:
+                missing[name] = str(e)
+        variants["full_image_mode"] = {"path": full, "mode": "image"}
+        variants["full_320x240"] = {"path": full, "size": (320, 240)}
+        models = compare_models(frames, variants)
 
     load = os.getloadavg()
     print(f"steps per run {args.steps}, period {cfg.step_period * 1e3:.0f} ms, "
           f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")  # fmt: skip
-    header = f"{'run':28s} {'stage':17s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s}"
+    header = f"{'run':34s} {'stage':17s} {'p50 ms':>8s} {'p99 ms':>8s} {'max ms':>8s}"
     print(header)
     print("-" * len(header))
     for run_name, stages in results.items():
         for stage, v in stages.items():
-            print(f"{run_name:28s} {stage:17s} {v['p50']:8.2f} {v['p99']:8.2f} {v['max']:8.2f}")
+            print(f"{run_name:34s} {stage:17s} {v['p50']:8.2f} {v['p99']:8.2f} {v['max']:8.2f}")
+    print(f"\npose thread lead at the end (ms) {leads}; threads {threads}")
+    print(f"\n{'pose variant':16s} {'p50 ms':>7s} {'p99 ms':>7s} {'cpu p50':>7s} {'found':>6s} "
+          f"{'wrist cm med/p95':>17s} {'elbow cm med/p95':>17s}   (vs full, same frames)")  # fmt: skip
+    for name, m in models.items():
+        w, el = m["wrist_cm"], m["elbow_cm"]
+        print(f"{name:16s} {m['latency_ms']['p50']:7.2f} {m['latency_ms']['p99']:7.2f} "
+              f"{m['cpu_ms']['p50']:7.2f} "
+              f"{m['found']:3d}/{m['frames']:<3d} {w['median']:8.2f}/{w['p95']:<8.2f} "
+              f"{el['median']:8.2f}/{el['p95']:<8.2f}")  # fmt: skip
+    for name, why in missing.items():
+        print(f"{name:16s} not measured: {why}")
     print()
+
     verdict = {}
-    for run_name, stages, late in (
-        ("a_replay_sim_woz", results["a_replay_sim_woz"], late_a),
-        ("b_video_mediapipe_sim_bc", results["b_video_mediapipe_sim_bc"], late_b),
-        ("c_replay_sim_diversion_rbf3", results["c_replay_sim_diversion_rbf3"], late_c),
-    ):
-        f2c, jit = stages["frame_to_command"]["p99"], stages["jitter"]["p99"]
-        ok = f2c <= TARGET_FRAME_TO_COMMAND_MS and jit <= TARGET_JITTER_MS
+    for run_name in results:
+        f2c = results[run_name].get("frame_to_command", {}).get("p99", float("nan"))
+        jit = results[run_name]["jitter"]["p99"]
+        ok = bool(f2c <= TARGET_FRAME_TO_COMMAND_MS and jit <= TARGET_JITTER_MS)
         verdict[run_name] = {"frame_to_command_p99_ms": f2c, "jitter_p99_ms": jit,
-                             "late_steps": late, "meets_targets": ok}  # fmt: skip
+                             "late_steps": late[run_name], "no_pose_steps": no_pose[run_name],
+                             "meets_targets": ok}  # fmt: skip
         print(f"{run_name}: frame→command p99 {f2c:.2f} ms (target ≤ {TARGET_FRAME_TO_COMMAND_MS}),"
-              f" jitter p99 {jit:.2f} ms (target ≤ {TARGET_JITTER_MS}), late steps {late}: "
+              f" jitter p99 {jit:.2f} ms (target ≤ {TARGET_JITTER_MS}), late steps "
+              f"{late[run_name]}, no-pose steps {no_pose[run_name]}: "
               f"{'MET' if ok else 'NOT MET'}")  # fmt: skip
+
+    rb, rb0, ra = results[b], results[b0], results[a]
+    f2c = rb["frame_to_command"]
+    rows = [
+        row("camera→robot frame→command p99 (Full, pose thread)", f2c["p99"], "ms",
+            pose_latency["p99"], "pose latency p99 alone (floor), same run",
+            f"p99 ≤ {TARGET_FRAME_TO_COMMAND_MS:g} ms", f2c["p99"] <= TARGET_FRAME_TO_COMMAND_MS),
+        row("camera→robot frame→command p50 (Full, pose thread)", f2c["p50"], "ms",
+            pose_latency["p50"], "pose latency p50 alone (floor), same run"),
+        row("camera→robot loop jitter p99 (Full, pose thread)", rb["jitter"]["p99"], "ms",
+            ra["jitter"]["p99"], "jitter p99 of the loop without a pose model, same run",
+            f"p99 ≤ {TARGET_JITTER_MS:g} ms", rb["jitter"]["p99"] <= TARGET_JITTER_MS),
+        row("camera→robot loop step time p99 (pose thread)", rb["total"]["p99"], "ms",
+            rb0["total"]["p99"], "step time p99 with the pose in the step (before), same run"),
+        row("camera→robot frame→command p99 (pose in the step, before)",
+            rb0["frame_to_command"]["p99"], "ms", rb0["pose"]["p99"],
+            "pose p99 in that step, same run"),
+    ]  # fmt: skip
+    ref = models["full"]["latency_ms"]
+    rows.append(row("pose compute per frame p50, full (process CPU)", models["full"]["cpu_ms"]["p50"],
+                    "ms", ref["p50"], "Full latency p50 on the same frames"))  # fmt: skip
+    for name, m in models.items():
+        rows.append(row(f"pose latency p99, {name}", m["latency_ms"]["p99"], "ms", ref["p99"],
+                        "Full (VIDEO, 640x480) p99 on the same frames, interleaved"))  # fmt: skip
+        if name != "full":
+            for part in ("wrist", "elbow"):
+                rows.append(row(f"{part} distance from Full p95, {name}", m[f"{part}_cm"]["p95"],
+                                "cm", None, "Full's own positions on the same frames"))  # fmt: skip
     if args.json:
         args.json.write_text(
             json.dumps(
-                {"results": results, "verdict": verdict, "load_average": load, "steps": args.steps},
+                {
+                    "results": results,
+                    "verdict": verdict,
+                    "models": models,
+                    "models_not_built": missing,
+                    "lead_ms": leads,
+                    "threads": threads,
+                    "load_average": load,
+                    "steps": args.steps,
+                    "rows": rows,
+                },
                 indent=1,
-            )
+            )  # fmt: skip
         )
     return 0
 

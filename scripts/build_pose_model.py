@@ -1,4 +1,4 @@
-"""Build the offline MediaPipe pose model ``build/pose_landmarker_full.task``.
+"""Build an offline MediaPipe pose model ``build/pose_landmarker_{lite,full,heavy}.task``.
 
 MediaPipe 1.x ships no model and nothing may be downloaded at run time, but the MediaPipe
 0.10.21 wheel (on the package registry) carries the BlazePose GHUM "full" detector and
@@ -17,8 +17,17 @@ bundler that ship in that wheel, writes the bundle plus a ``.sha256`` sidecar, a
 the venv. It is idempotent: when the bundle exists and its sidecar matches, it does nothing.
 The models are Apache-2.0 (MediaPipe).
 
-Usage: ``python scripts/build_pose_model.py [--out build/pose_landmarker_full.task]
-[--keep-venv] [--force]``
+Lite and heavy (``--model lite|heavy``): the detector is the same for all three BlazePose GHUM
+variants, but no wheel on the registry carries ``pose_landmark_lite.tflite`` or
+``pose_landmark_heavy.tflite``: the 0.10.21 wheel has only ``pose_landmark_full.tflite`` under
+``mediapipe/modules/pose_landmark/``, and its own ``solutions/pose.py`` downloads the other two
+from MediaPipe's GitHub repository at run time, which cannot happen here. A lab that has the
+file (from the MediaPipe repository, Apache-2.0) passes it with ``--landmark-tflite PATH`` and
+the bundle is built offline the same way; without it the build stops and says which file is
+missing where.
+
+Usage: ``python scripts/build_pose_model.py [--model full|lite|heavy] [--landmark-tflite PATH]
+[--out build/pose_landmarker_MODEL.task] [--keep-venv] [--force]``
 """
 
 from __future__ import annotations
@@ -34,12 +43,26 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+MODELS = ("lite", "full", "heavy")
 DEFAULT_OUT = ROOT / "build" / "pose_landmarker_full.task"
 MEDIAPIPE_SOURCE = "mediapipe==0.10.21"
 # 0.10.21 was built against numpy 1.x and protobuf 4.x; newer ones break its imports.
 BUILD_REQUIREMENTS = [MEDIAPIPE_SOURCE, "numpy<2", "protobuf<5"]
 DETECTOR_IN_WHEEL = "mediapipe/modules/pose_detection/pose_detection.tflite"
 LANDMARKER_IN_WHEEL = "mediapipe/modules/pose_landmark/pose_landmark_full.tflite"
+
+
+def default_out(model: str) -> Path:
+    return ROOT / "build" / f"pose_landmarker_{model}.task"
+
+
+def landmarker_in_wheel(model: str) -> str:
+    return f"mediapipe/modules/pose_landmark/pose_landmark_{model}.tflite"
+
+
+class MissingModelFile(RuntimeError):
+    """A TFLite file the requested model needs is in no registry package and was not given."""
+
 
 # Runs inside the throw-away venv; argv: detector, landmarker, output bundle.
 _BUNDLE_PROGRAM = r"""
@@ -100,18 +123,35 @@ def build_pose_model(
     keep_venv: bool = False,
     force: bool = False,
     python: str = sys.executable,
+    model: str = "full",
+    landmark_tflite: Path | None = None,
 ) -> Path:
-    """Build (or keep) the pose bundle at ``out``; returns ``out``.
+    """Build (or keep) the pose bundle of ``model`` at ``out``; returns ``out``.
 
-    A lock file beside ``out`` serialises concurrent builds (two test processes may ask at
-    once); the second one finds the finished bundle and returns.
+    The landmark TFLite comes from the 0.10.21 wheel, or from ``landmark_tflite`` when given
+    (the only way to lite and heavy, see the module docstring). A lock file beside ``out``
+    serialises concurrent builds (two test processes may ask at once); the second one finds
+    the finished bundle and returns.
     """
+    if model not in MODELS:
+        raise ValueError(f"model must be one of {MODELS}, not {model!r}")
+    if landmark_tflite is not None:
+        landmark_tflite = Path(landmark_tflite).resolve()
+        if not landmark_tflite.is_file():
+            raise MissingModelFile(f"--landmark-tflite {landmark_tflite} is not a file")
     out = Path(out).resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out.with_name(out.name + ".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if not force and is_built(out):
             return out
+        if landmark_tflite is None and model != "full":
+            raise MissingModelFile(
+                f"{MEDIAPIPE_SOURCE} wheel lacks {landmarker_in_wheel(model)} (it carries only "
+                f"{LANDMARKER_IN_WHEEL}; MediaPipe downloads the {model} model from its GitHub "
+                "repository at run time, and no registry package we checked carries it): "
+                "pass the file with --landmark-tflite PATH"
+            )
         venv = Path(venv_dir) if venv_dir else out.parent / "mediapipe-0.10.21-venv"
         log: list[str] = []
         if venv.exists():
@@ -126,7 +166,7 @@ def build_pose_model(
                 capture_output=True, text=True, check=True,
             ).stdout.strip()  # fmt: skip
             det = Path(site) / DETECTOR_IN_WHEEL
-            lmk = Path(site) / LANDMARKER_IN_WHEEL
+            lmk = landmark_tflite or Path(site) / LANDMARKER_IN_WHEEL
             for f in (det, lmk):
                 if not f.is_file():
                     raise RuntimeError(f"{MEDIAPIPE_SOURCE} wheel lacks {f}")
@@ -151,13 +191,28 @@ def build_pose_model(
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    ap.add_argument("--model", choices=MODELS, default="full")
+    ap.add_argument(
+        "--landmark-tflite", type=Path, default=None,
+        help="pose_landmark_MODEL.tflite to bundle (needed for lite and heavy)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--out", type=Path, default=None, help="default build/pose_landmarker_MODEL.task"
+    )
     ap.add_argument("--venv", type=Path, default=None, help="throw-away venv folder")
     ap.add_argument("--keep-venv", action="store_true")
     ap.add_argument("--force", action="store_true", help="rebuild even if cached")
     args = ap.parse_args(argv)
-    cached = not args.force and is_built(args.out.resolve())
-    path = build_pose_model(args.out, args.venv, args.keep_venv, args.force)
+    out = args.out or default_out(args.model)
+    cached = not args.force and is_built(out.resolve())
+    try:
+        path = build_pose_model(
+            out, args.venv, args.keep_venv, args.force,
+            model=args.model, landmark_tflite=args.landmark_tflite,
+        )  # fmt: skip
+    except MissingModelFile as e:
+        print(f"cannot build the {args.model} pose model: {e}", file=sys.stderr)
+        return 2
     print(f"{'cached' if cached else 'built'}: {path} sha256 {sha256_of(path)}")
     return 0
 

@@ -36,6 +36,7 @@ from app.storage.models import (
 )
 from app.storage.repo import episode_arrays
 from tests.conftest import make_trial as conftest_make_trial
+from tests.test_pose import astronaut, pose_model  # noqa: F401 - fixtures
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -263,9 +264,7 @@ def test_bc_mode_acts_from_the_first_pose_as_trained(published):
         mode = make_mode("bc:7", policy_loader=lambda i, pad=pad: _Const(pad))
         loop.run_episode(mode, rows.append, steps=15)
         cmd = np.array([r["command"] for r in rows])
-        np.testing.assert_allclose(
-            cmd[:resting], np.tile(kin.HOME_POSE, (resting, 1)), atol=1e-12
-        )
+        np.testing.assert_allclose(cmd[:resting], np.tile(kin.HOME_POSE, (resting, 1)), atol=1e-12)
         assert np.all(cmd[resting] != kin.HOME_POSE), pad
 
 
@@ -350,3 +349,174 @@ def test_killed_controller_keeps_flushed_steps(published, db, tmp_path):
     assert eid in leftover_incomplete(db)
     with db.read() as s:
         assert s.get(Episode, eid).incomplete is True
+
+
+# -- pose off the loop (issue 17): real frames, the real model, a fake clock ---------------------
+
+
+class GatedCapture:
+    """A real ``cv2.VideoCapture`` whose ``grab`` waits for a permit: the test decides when the
+    pose thread may take its next frame, so what the loop sees does not depend on speed."""
+
+    def __init__(self, path) -> None:
+        import threading
+
+        import cv2
+
+        self.cap = cv2.VideoCapture(str(path))
+        self.permits = threading.Semaphore(0)
+        self.grabs = 0
+
+    def allow(self, n: int = 1) -> None:
+        for _ in range(n):
+            self.permits.release()
+
+    def isOpened(self) -> bool:  # noqa: N802 - VideoCapture's name
+        return self.cap.isOpened()
+
+    def grab(self) -> bool:
+        self.permits.acquire()
+        self.grabs += 1
+        return self.cap.grab()
+
+    def retrieve(self):
+        return self.cap.retrieve()
+
+    def set(self, prop, value) -> bool:
+        return self.cap.set(prop, value)
+
+    def release(self) -> None:
+        self.allow(100)  # a thread still waiting for a frame may end
+        self.cap.release()
+
+
+@pytest.fixture(scope="module")
+def person_video(tmp_path_factory, astronaut):  # noqa: F811 - the imported fixture
+    import cv2
+
+    from tests.test_pose import _frame_640x480
+
+    path = tmp_path_factory.mktemp("video") / "person.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 20.0, (640, 480))
+    person = cv2.cvtColor(_frame_640x480(astronaut), cv2.COLOR_RGB2BGR)
+    for k in range(6):
+        writer.write(np.roll(person, 4 * k, axis=1))
+    writer.release()
+    return path
+
+
+def wait_for(predicate, timeout: float = 60.0) -> None:
+    """Poll in real time: the pose thread runs the real model at its own speed."""
+    end = time.monotonic() + timeout
+    while not predicate():
+        assert time.monotonic() < end, "the pose thread did not produce a pose in time"
+        time.sleep(0.005)
+
+
+def pose_driven_mode():
+    class PoseDriven(FollowMode):
+        needs_pose = True
+        needs_performer = False
+
+        def command(self, observation, human_hand, performer):
+            return None if observation is None else kin.HOME_POSE
+
+    return PoseDriven()
+
+
+def test_pose_thread_hands_over_the_newest_pose_and_refuses_old_ones(pose_model, person_video):  # noqa: F811
+    from app.controller.loop import ThreadedVideoPoseInput
+
+    clock = FakeClock(10.0)
+    gate = GatedCapture(person_video)
+    pose = ThreadedVideoPoseInput(
+        str(person_video), pose_model, clock, max_age_s=0.17, fixed_lead_s=0.02, capture=gate
+    )
+    try:
+        assert pose.capture(clock.now()) is None  # nothing estimated yet: no pose, no wait
+        gate.allow(1)
+        clock.advance(0.1)  # past the first capture time
+        wait_for(lambda: pose.estimates == 1)
+        first = pose.capture(clock.now())
+        sample, taken = first
+        assert sample.ok and taken == pytest.approx(10.1, abs=0.05)
+        assert pose.frame_time(first) == taken
+        # Today's rule (LatestPoseInput): usable up to max_age_s after its frame, then refused.
+        assert pose.estimate(first, taken + 0.16) is sample
+        assert pose.estimate(first, taken + 0.18) is None
+        # A later frame replaces it: the loop always gets the newest.
+        gate.allow(1)
+        clock.advance(0.1)
+        wait_for(lambda: pose.estimates == 2)
+        second = pose.capture(clock.now())
+        assert second[1] > taken and second[0].ok
+        assert second[0].t > sample.t  # MediaPipe's timestamps follow the capture times
+        assert pose.error is None
+        st = pose.status()
+        assert st["estimates"] == 2 and st["model"] == pose_model.name
+    finally:
+        pose.close()
+
+
+def test_the_loop_never_waits_for_the_pose_thread(pose_model, person_video):  # noqa: F811
+    from app.controller.loop import ThreadedVideoPoseInput
+
+    clock = FakeClock()
+    puppet = SimulatedPepper(clock=clock)
+    puppet.connect()
+    gate = GatedCapture(person_video)
+    pose = ThreadedVideoPoseInput(
+        str(person_video), pose_model, clock, max_age_s=0.17, fixed_lead_s=0.02, capture=gate
+    )
+    loop = ControlLoop(puppet, pose, None, clock, LoopConfig(watchdog_s=0.52))
+    try:
+        # The thread is stuck waiting for a frame: every step runs on time, without a pose.
+        rows: list[dict] = []
+        res = loop.run_episode(pose_driven_mode(), rows.append, steps=20)
+        assert res.steps == 20 and res.late_steps == 0 and res.no_pose_steps == 20
+        assert pose.estimates == 0 and all(r["observation"] is None for r in rows)
+        assert res.watchdog_steps > 0  # no pose for longer than the watchdog: the puppet holds
+
+        # One frame through; the thread then waits again. The steps use that pose while it is
+        # younger than max_age_s (0.17 s: 4 steps), and refuse it after.
+        gate.allow(1)
+        wait_for(lambda: pose.estimates == 1)
+        _, taken = pose.capture(clock.now())
+        rows = []
+        t0 = clock.now()
+        res = loop.run_episode(pose_driven_mode(), rows.append, steps=8)
+        assert res.steps == 8 and pose.estimates == 1
+        ages = [t0 + r["timestamp"] - taken for r in rows]
+        used = [r["observation"] is not None for r in rows]
+        assert used == [a <= 0.17 + 1e-9 for a in ages]
+        assert used[:3] == [True] * 3 and not any(used[4:])
+        for r in rows:
+            if r["observation"] is not None:
+                # frame→command includes how old the pose's frame was when the step took it.
+                t = r["timings"]
+                assert t["age"] >= 0 and t["frame_to_command"] >= t["age"]
+            else:
+                assert "frame_to_command" not in r["timings"]
+    finally:
+        pose.close()
+
+
+def test_controller_video_source_runs_in_its_own_thread(imported_db, pose_model, person_video):  # noqa: F811
+    import httpx
+
+    from tests.conftest import start_controller
+
+    with start_controller(imported_db.url, "--pose", "video", "--video", str(person_video)) as base:
+        deadline = time.monotonic() + 60
+        while True:
+            st = httpx.get(base + "/state").json()
+            if st["pose_ok"] or time.monotonic() > deadline:
+                break
+            time.sleep(0.1)
+    assert st["pose_source"] == "video" and st["pose_ok"] is True
+    thread = st["pose_thread"]
+    assert thread["model"] == "pose_landmarker_full.task" and thread["error"] is None
+    assert thread["estimates"] > 0 and thread["max_age_s"] == pytest.approx(0.2)
+    # Between episodes the live view shows the newest pose: a plausible forearm.
+    wrist, elbow = np.array(st["skeleton"]["wrist"]), np.array(st["skeleton"]["elbow"])
+    assert 0.12 < np.linalg.norm(wrist - elbow) < 0.40

@@ -179,3 +179,65 @@ def test_replay_source_over_an_episode():
     gap[3] = np.nan
     s = ReplayPoseSource(gap).sample_at(0.15)
     assert isinstance(s, PoseSample) and not s.ok and s.wrist is None
+
+
+# -- models and options (issue 17) ---------------------------------------------------------------
+
+
+def test_model_names_and_running_modes(pose_model, astronaut, tmp_path):
+    from app.config import Settings
+    from app.controller.pose import POSE_MODELS, model_path_for
+
+    assert POSE_MODELS == ("lite", "full", "heavy")
+    assert model_path_for("full") == DEFAULT_MODEL_PATH
+    with pytest.raises(ValueError, match="pose model must be one of"):
+        model_path_for("medium")
+    assert Settings(data_dir=tmp_path).pose_model == "full"
+    assert Settings(data_dir=tmp_path, pose_model="lite").pose_model == "lite"
+    with pytest.raises(ValueError):
+        Settings(data_dir=tmp_path, pose_model="medium")
+    # A lite/heavy bundle that is not built says how to build it from a brought file.
+    missing_lite = tmp_path / "pose_landmarker_lite.task"
+    with pytest.raises(PoseModelError, match="--model lite --landmark-tflite"):
+        check_pose_model(missing_lite)
+    # IMAGE mode detects afresh on every frame; it finds the same arm as VIDEO mode.
+    with PoseEstimator(pose_model) as v, PoseEstimator(pose_model, running_mode="image") as i:
+        sv, si = v.estimate(astronaut, 0), i.estimate(astronaut, 0)
+    assert sv.ok and si.ok
+    assert np.linalg.norm(sv.wrist - si.wrist) < 0.05
+    with pytest.raises(ValueError, match="running_mode"):
+        PoseEstimator(pose_model, running_mode="live")
+
+
+def test_build_script_names_the_missing_lite_file(tmp_path):
+    out = subprocess.run(
+        [sys.executable, str(BUILD_SCRIPT), "--model", "lite", "--out", str(tmp_path / "l.task")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 2
+    assert "mediapipe==0.10.21 wheel lacks" in out.stderr
+    assert "mediapipe/modules/pose_landmark/pose_landmark_lite.tflite" in out.stderr
+    assert "--landmark-tflite" in out.stderr
+    assert not (tmp_path / "l.task").exists()
+    out = subprocess.run(
+        [sys.executable, str(BUILD_SCRIPT), "--model", "heavy",
+         "--landmark-tflite", str(tmp_path / "none.tflite"), "--out", str(tmp_path / "h.task")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 2 and "is not a file" in out.stderr
+
+
+@pytest.mark.parametrize("name", ["lite", "heavy"])
+def test_other_models_find_the_astronaut_when_built(name, pose_model, astronaut):
+    from app.controller.pose import model_path_for
+
+    path = model_path_for(name)
+    try:
+        check_pose_model(path)
+    except PoseModelError as e:
+        pytest.skip(f"{name} not built (needs its TFLite file, no registry wheel has it): {e}")
+    with PoseEstimator(path) as est, PoseEstimator(pose_model) as full:
+        s, f = est.estimate(astronaut, 0), full.estimate(astronaut, 0)
+    assert s.ok and 0.12 < np.linalg.norm(s.wrist - s.elbow) < 0.40
+    # The same person's arm: within 15 cm of the Full model's (the wrist is at the image edge).
+    assert np.linalg.norm(s.elbow - f.elbow) < 0.15

@@ -7,6 +7,18 @@ never hidden. The loop does not burst to catch up (that would send the robot a f
 targets); when it has fallen more than a period behind it re-anchors the schedule at now.
 Each step records per-stage times in ms, LeRobot-style (``capture``, ``pose``, ``policy``,
 ``send``, ``total``, plus ``late``), measured with ``time.perf_counter`` whatever the clock.
+``frame_to_command`` is the time from the capture of the frame whose pose this step used to the
+command sent: for an input that estimates in the step (video, replay) that is the step's own
+capture-to-send time; for an input that estimates elsewhere (``ThreadedVideoPoseInput``, the
+browser camera) it adds ``age``, how old that pose's frame was when the step took it, so the
+pose model's latency is always inside the figure.
+
+Pose off the loop. ``ThreadedVideoPoseInput`` captures and estimates in its own thread and keeps
+only the newest pose with its frame's capture time; the step takes it under a lock held for a
+tuple read, never waiting for an estimate. The thread schedules each capture one measured pose
+latency (a high quantile of the recent ones) before the loop's next step, learned from the
+times the loop takes poses, so the pose a step takes is as young as the model allows. A pose
+older than ``max_age_s`` is refused (a "no pose" step), the rule of ``LatestPoseInput``.
 
 Per step, in order: capture a frame (or a replayed pose) and estimate the pose (no pose gives a
 "no pose" step: observation and human_hand None, never the last good numbers); read the
@@ -31,6 +43,7 @@ Safety.
 from __future__ import annotations
 
 import abc
+import os
 import threading
 import time
 from collections import deque
@@ -47,6 +60,8 @@ from app.domain.robots import pepper as kin
 from app.domain.tasks import FISTBUMP
 
 STAGES = ("capture", "pose", "policy", "send", "total")
+# Recorded per step beside the stages; ``age`` only when the input says when its frame was taken.
+DERIVED = ("frame_to_command", "age")
 HUMAN_HAND_OFFSET = np.array([0.75, 0.0, 0.9])  # DATA-FORMAT.md §3
 
 
@@ -90,6 +105,11 @@ class PoseInput(abc.ABC):
     @abc.abstractmethod
     def estimate(self, frame: Any, now: float) -> PoseSample | None: ...
 
+    def frame_time(self, frame: Any) -> float | None:
+        """When (loop clock) ``frame`` was captured, for an input that captured it before the
+        step; None when the step itself captured it (its age is then part of the step)."""
+        return None
+
     def close(self) -> None:  # noqa: B027 - inputs without resources need nothing
         pass
 
@@ -113,7 +133,7 @@ class ReplayPoseInput(PoseInput):
 class VideoPoseInput(PoseInput):
     """Frames from an OpenCV capture (camera index or video file) through MediaPipe."""
 
-    def __init__(self, source: int | str, model_path: Any = None, **options: float) -> None:
+    def __init__(self, source: int | str, model_path: Any = None, **options: Any) -> None:
         import cv2
 
         from app.controller.pose import DEFAULT_MODEL_PATH, PoseEstimator, PoseSourceError
@@ -148,21 +168,36 @@ class VideoPoseInput(PoseInput):
 
     def close(self) -> None:
         self.cap.release()
-        self.estimator.close()
+        if hasattr(self, "estimator"):
+            self.estimator.close()
+
+
+DEFAULT_MAX_AGE_S = 0.2
+DEFAULT_POSE_NICE = 5
+# A step whose pose is not ready takes the one before, a period older: to keep those under 1 %
+# of steps (so the p99 is not one of them) the lead is near the slowest of the recent latencies;
+# not the slowest itself, so that one hiccup does not set the lead for a whole window.
+DEFAULT_LEAD_QUANTILE = 0.995
+# The first estimates of a landmarker pay one-off costs (graph start, first tensors): the
+# schedule leaves them out, or one slow start would set the lead for a whole window.
+WARMUP_ESTIMATES = 3
+MIN_SCHEDULE_SAMPLES = 20
 
 
 class LatestPoseInput(PoseInput):
-    """The latest pose pushed from elsewhere (the browser camera), if younger than ``max_age_s``."""
+    """The latest pose pushed from elsewhere (browser camera, pose thread), if younger than
+    ``max_age_s`` measured from its frame's time (``captured_at``, default: when pushed)."""
 
-    def __init__(self, clock: Clock, max_age_s: float = 0.2) -> None:
+    def __init__(self, clock: Clock, max_age_s: float = DEFAULT_MAX_AGE_S) -> None:
         self.clock = clock
         self.max_age_s = max_age_s
         self._lock = threading.Lock()
         self._latest: tuple[PoseSample, float] | None = None
 
-    def push(self, sample: PoseSample) -> None:
+    def push(self, sample: PoseSample, captured_at: float | None = None) -> None:
+        at = self.clock.now() if captured_at is None else float(captured_at)
         with self._lock:
-            self._latest = (sample, self.clock.now())
+            self._latest = (sample, at)
 
     def capture(self, now: float) -> tuple[PoseSample, float] | None:
         with self._lock:
@@ -172,6 +207,244 @@ class LatestPoseInput(PoseInput):
         if frame is None or now - frame[1] > self.max_age_s:
             return None
         return frame[0]
+
+    def frame_time(self, frame: tuple[PoseSample, float] | None) -> float | None:
+        return None if frame is None else frame[1]
+
+
+class ThreadedVideoPoseInput(LatestPoseInput):
+    """Capture and pose estimation in their own thread; the loop takes the newest pose.
+
+    ``source``: a camera index or a video file (which loops, and is read on demand, like a
+    camera that exposes when asked). The thread captures one frame per loop step, ``lead_s``
+    before the step is due; ``lead_s`` is the ``lead_quantile`` of the last ``window`` times
+    from a capture time to its pose (grab, decode, estimate) plus ``margin_s`` (``fixed_lead_s``
+    overrides it). The step times come
+    from the loop: every ``capture`` call is a step, so phase and period are learned; before
+    the first one the thread uses ``period_s`` from its start. A live camera delivers frames
+    at its own rate: the thread grabs (without decoding) every one, so no stale frame waits in
+    the driver's queue, and decodes and estimates the last one grabbed before the capture time.
+
+    ``nice``: the pose thread, and the MediaPipe threads it starts (they inherit it), run at
+    this niceness above the loop's, so that on two cores a step due now is not queued behind
+    the model; 0 keeps them equal. The landmarker is created in the thread for that reason.
+
+    ``latencies_ms`` (capture → pose published) and ``estimates`` are for benchmarks and the
+    live view; ``error`` holds the last exception of the thread (which keeps going).
+    """
+
+    def __init__(
+        self,
+        source: int | str,
+        model_path: Any = None,
+        clock: Clock | None = None,
+        max_age_s: float = DEFAULT_MAX_AGE_S,
+        period_s: float = FISTBUMP.step_period,
+        lead_quantile: float = DEFAULT_LEAD_QUANTILE,
+        margin_s: float = 0.001,
+        fixed_lead_s: float | None = None,
+        window: int = 200,
+        capture: Any = None,
+        nice: int = DEFAULT_POSE_NICE,
+        **options: Any,
+    ) -> None:
+        import cv2
+
+        from app.controller.pose import DEFAULT_MODEL_PATH, PoseSourceError, check_pose_model
+        from app.controller.robot import MonotonicClock
+
+        super().__init__(clock or MonotonicClock(), max_age_s)
+        model_path = model_path or DEFAULT_MODEL_PATH
+        check_pose_model(model_path)
+        if period_s <= 0 or not 0 < lead_quantile <= 1:
+            raise ValueError("period_s > 0 and lead_quantile in (0, 1] are required")
+        self._cv2 = cv2
+        self.is_camera = isinstance(source, int)
+        # ``capture``: an object with VideoCapture's grab/retrieve/set/release, for a source
+        # that OpenCV opens some other way (e.g. a gated file in tests).
+        self.cap = capture or cv2.VideoCapture(source if self.is_camera else str(source))
+        if not self.cap.isOpened():
+            self.cap.release()
+            raise PoseSourceError(
+                f"cannot open {'camera' if self.is_camera else 'video'} {source!r}"
+            )
+        self.path = source
+        self.nice = int(nice)
+        self.period_s = float(period_s)
+        self.lead_quantile = float(lead_quantile)
+        self.margin_s = float(margin_s)
+        self.fixed_lead_s = fixed_lead_s
+        self.latencies_ms: deque[float] = deque(maxlen=window)
+        self._schedule_ms: deque[float] = deque(maxlen=window)
+        self.estimates = 0
+        self.error: BaseException | None = None
+        self._ticks: deque[float] = deque(maxlen=11)
+        self._anchor = self.clock.now()
+        self._t0 = self._anchor
+        self._last_ms = -1
+        self._frame_interval = 1 / 30.0
+        self._stop_event = threading.Event()
+        ready = threading.Event()
+        self._thread = threading.Thread(
+            target=self._run, args=(model_path, options, ready), name="pose", daemon=True
+        )
+        self._thread.start()
+        ready.wait()
+        if self.error is not None:
+            self._thread.join(timeout=5)
+            self.cap.release()
+            raise self.error
+
+    # -- what the loop calls (never blocks on the thread) ------------------------------------
+    def start(self, t0: float) -> None:
+        with self._lock:
+            self._ticks.clear()
+            self._anchor = float(t0)
+
+    def capture(self, now: float) -> tuple[PoseSample, float] | None:
+        with self._lock:
+            if not self._ticks or now > self._ticks[-1]:
+                self._ticks.append(now)
+            return self._latest
+
+    def newest(self) -> PoseSample | None:
+        """The newest pose if younger than ``max_age_s``, for callers other than the loop
+        (which must use ``capture``: its calls are the step times the thread learns)."""
+        now = self.clock.now()
+        with self._lock:
+            latest = self._latest
+        return self.estimate(latest, now)
+
+    def status(self) -> dict[str, Any]:
+        """For the live view: the model, estimates so far, latency p50/p99 (ms), lead (ms)."""
+        lat = list(self.latencies_ms)
+        return {
+            "model": self.estimator.model_path.name,
+            "estimates": self.estimates,
+            "latency_p50_ms": float(np.percentile(lat, 50)) if lat else None,
+            "latency_p99_ms": float(np.percentile(lat, 99)) if lat else None,
+            "lead_ms": self.lead_s() * 1e3,
+            "max_age_s": self.max_age_s,
+            "error": None if self.error is None else repr(self.error),
+        }
+
+    # -- the schedule ------------------------------------------------------------------------
+    def lead_s(self) -> float:
+        """How long before a step the frame for it is captured."""
+        if self.fixed_lead_s is not None:
+            return float(self.fixed_lead_s)
+        if len(self._schedule_ms) < MIN_SCHEDULE_SAMPLES:
+            # Too few latencies for a high quantile: a period early, which few estimates miss.
+            return min(self.period_s, self.max_age_s)
+        q = float(np.quantile(list(self._schedule_ms), self.lead_quantile))
+        # Beyond max_age_s the pose would be refused anyway; above a period it still pays to
+        # capture early (the thread then serves every other step, each as young as it can be).
+        return min(q / 1e3 + self.margin_s, self.max_age_s)
+
+    def next_capture_time(self, now: float) -> float:
+        """The capture time, at or after ``now``, for the next step the loop will take."""
+        with self._lock:
+            ticks = list(self._ticks)
+            anchor = self._anchor
+        period = self.period_s
+        if len(ticks) >= 2:
+            diffs = np.diff(ticks)
+            period = float(np.median(diffs))
+        if ticks:
+            anchor = ticks[-1]
+        lead = self.lead_s()
+        k = np.ceil((now + lead - anchor) / period - 1e-9)
+        return anchor + max(k, 0) * period - lead
+
+    # -- the thread --------------------------------------------------------------------------
+    def _wait_until(self, t: float) -> bool:
+        """Sleep until the clock reads ``t`` (False when stopped first)."""
+        while not self._stop_event.is_set():
+            remaining = t - self.clock.now()
+            if remaining <= 0:
+                return True
+            # Short sleeps: a FakeClock only moves when the loop advances it.
+            self._stop_event.wait(min(remaining, 0.002) if remaining > 0.002 else 0.0002)
+        return False
+
+    def _grab(self) -> bool:
+        ok = self.cap.grab()
+        if not ok and not self.is_camera:
+            self.cap.set(self._cv2.CAP_PROP_POS_FRAMES, 0)
+            ok = self.cap.grab()
+        return bool(ok)
+
+    def _run(self, model_path: Any, options: dict[str, Any], ready: threading.Event) -> None:
+        from app.controller.pose import PoseEstimator
+
+        try:
+            if self.nice and hasattr(os, "setpriority"):
+                # Linux: 0 is the calling thread, and threads started from it inherit this.
+                os.setpriority(os.PRIO_PROCESS, 0, os.getpriority(os.PRIO_PROCESS, 0) + self.nice)
+            self.estimator = PoseEstimator(model_path, **options)
+        except Exception as e:  # noqa: BLE001 - raised again in __init__
+            self.error = e
+            return
+        finally:
+            ready.set()
+        while not self._stop_event.is_set():
+            try:
+                self._one()
+            except Exception as e:  # noqa: BLE001 - the thread must outlive a bad frame
+                self.error = e
+                self._stop_event.wait(self.period_s)
+
+    def _one(self) -> None:
+        target = self.next_capture_time(self.clock.now())
+        if self.is_camera:
+            # Drain the driver's queue up to the capture time: the frame used is the newest.
+            t_prev: float | None = None
+            while True:
+                if not self._grab():
+                    self._stop_event.wait(self._frame_interval)
+                    return
+                t_grab = self.clock.now()
+                s0, overshoot = time.perf_counter(), 0.0
+                if t_prev is not None and 0 < t_grab - t_prev < 1.0:
+                    self._frame_interval += 0.1 * (t_grab - t_prev - self._frame_interval)
+                t_prev = t_grab
+                # The next frame would come after the capture time: this one is the newest.
+                if t_grab + self._frame_interval > target:
+                    break
+        else:
+            if not self._wait_until(target):
+                return
+            # The schedule's latency runs from the capture time, so it holds the grab (the
+            # file read) and a late wake-up too, not only the estimate.
+            s0, overshoot = time.perf_counter(), max(self.clock.now() - target, 0.0)
+            if not self._grab():
+                return
+            t_grab = self.clock.now()
+        c0 = time.perf_counter()
+        ok, bgr = self.cap.retrieve()
+        if not ok or bgr is None:
+            return
+        ms = max(int((t_grab - self._t0) * 1000), self._last_ms + 1)
+        self._last_ms = ms
+        rgb = self._cv2.cvtColor(bgr, self._cv2.COLOR_BGR2RGB)
+        sample = self.estimator.estimate(rgb, ms)
+        # Measured on perf_counter: a FakeClock does not move while the thread works.
+        done = time.perf_counter()
+        self.latencies_ms.append((done - c0) * 1e3)
+        if self.estimates >= WARMUP_ESTIMATES:
+            self._schedule_ms.append((done - s0 + overshoot) * 1e3)
+        self.estimates += 1
+        with self._lock:
+            if self._latest is None or t_grab >= self._latest[1]:
+                self._latest = (sample, t_grab)
+
+    def close(self) -> None:
+        self._stop_event.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5)
+        self.cap.release()
+        if hasattr(self, "estimator"):
+            self.estimator.close()
 
 
 class PerformerInput(abc.ABC):
@@ -260,7 +533,7 @@ class EpisodeResult:
 
 def timing_summary(timings: list[dict[str, float]]) -> dict[str, dict[str, float]]:
     out: dict[str, dict[str, float]] = {}
-    for key in (*STAGES, "late"):
+    for key in (*STAGES, "late", *DERIVED):
         v = np.array([t[key] for t in timings if key in t], dtype=np.float64)
         if len(v):
             out[key] = {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
@@ -433,6 +706,13 @@ class ControlLoop:
                 "capture": (c1 - c0) * 1e3, "pose": (c2 - c1) * 1e3, "policy": (c3 - c2) * 1e3,
                 "send": (c4 - c3) * 1e3, "late": lateness * 1e3,
             }  # fmt: skip
+            if sample is not None and sample.ok and command is not None:
+                # From the used pose's frame to this step's command.
+                taken = self.pose.frame_time(frame) if self.pose is not None else None
+                age = 0.0 if taken is None else max(now - taken, 0.0) * 1e3
+                if taken is not None:
+                    timings["age"] = age
+                timings["frame_to_command"] = age + (c4 - c0) * 1e3
             row = {
                 "t": k,
                 "timestamp": now - t0,

@@ -7,14 +7,17 @@ judged unusable, see ``min_visibility``) a sample has ``ok=False`` and ``None`` 
 the last good numbers: whoever builds the state decides how to bridge a gap.
 
 Model: MediaPipe 1.x ships no model and nothing is downloaded at run time. The app uses
-``build/pose_landmarker_full.task``, built offline by ``scripts/build_pose_model.py`` from
-the BlazePose GHUM "full" models of the MediaPipe 0.10.21 wheel. ``check_pose_model`` is
-the start-up check; its error says how to build the model.
+``build/pose_landmarker_<name>.task`` (``POSE_MODELS``: lite, full, heavy; default full,
+setting ``APP_POSE_MODEL``), built offline by ``scripts/build_pose_model.py --model NAME``.
+Only "full" can be built from the registry alone (the MediaPipe 0.10.21 wheel carries its
+TFLite file); lite and heavy need their landmark TFLite file given to the build script.
+``check_pose_model`` is the start-up check; its error says how to build the model.
 
 Sources:
 
-* ``PoseEstimator``: one PoseLandmarker in VIDEO mode (tracking between frames, so
-  timestamps must increase). ``estimate(rgb, timestamp_ms)`` for decoded frames and
+* ``PoseEstimator``: one PoseLandmarker, in VIDEO mode by default (tracking between frames,
+  so timestamps must increase; the detector runs only when the track is lost, which makes it
+  about twice as fast as IMAGE mode, which detects on every frame). ``estimate(rgb, timestamp_ms)`` for decoded frames and
   ``estimate_jpeg(data, timestamp_ms)`` for frames a browser sends.
 * ``MediaPipePoseSource``: an OpenCV ``VideoCapture`` (camera index or video file) feeding a
   PoseEstimator. Video files are time-stamped by their own frame times, cameras by the
@@ -38,14 +41,27 @@ import zipfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from app.domain.tasks import FISTBUMP
 
 ROOT = Path(__file__).resolve().parents[2]
-DEFAULT_MODEL_PATH = ROOT / "build" / "pose_landmarker_full.task"
+POSE_MODELS = ("lite", "full", "heavy")
+DEFAULT_POSE_MODEL = "full"
 BUILD_COMMAND = "python scripts/build_pose_model.py"
+RUNNING_MODES = ("video", "image")
+
+
+def model_path_for(name: str = DEFAULT_POSE_MODEL) -> Path:
+    """Where the bundle of pose model ``name`` (lite | full | heavy) is built."""
+    if name not in POSE_MODELS:
+        raise ValueError(f"pose model must be one of {POSE_MODELS}, not {name!r}")
+    return ROOT / "build" / f"pose_landmarker_{name}.task"
+
+
+DEFAULT_MODEL_PATH = model_path_for(DEFAULT_POSE_MODEL)
 BUNDLE_MEMBERS = ("pose_detector.tflite", "pose_landmarks_detector.tflite")
 RIGHT_WRIST = 16
 RIGHT_ELBOW = 14
@@ -85,7 +101,15 @@ def _sidecar(path: Path) -> Path:
 def check_pose_model(path: str | Path = DEFAULT_MODEL_PATH) -> None:
     """Raise PoseModelError unless ``path`` is a finished, intact pose bundle."""
     path = Path(path)
-    how = f"build it with `{BUILD_COMMAND}` (offline from the registry, about a minute)"
+    variant = next((n for n in POSE_MODELS if path.name == f"pose_landmarker_{n}.task"), None)
+    if variant in (None, DEFAULT_POSE_MODEL):
+        how = f"build it with `{BUILD_COMMAND}` (offline from the registry, about a minute)"
+    else:
+        how = (
+            f"build it with `{BUILD_COMMAND} --model {variant} --landmark-tflite "
+            f"pose_landmark_{variant}.tflite` (MediaPipe's registry wheels carry only the full "
+            "landmark model; the lite and heavy ones must be brought as files)"
+        )
     if not path.is_file():
         raise PoseModelError(f"pose model not found at {path}: {how}")
     side = _sidecar(path)
@@ -129,7 +153,12 @@ class PoseSource(abc.ABC):
 
 
 class PoseEstimator:
-    """MediaPipe PoseLandmarker (VIDEO mode) on single frames with increasing timestamps."""
+    """MediaPipe PoseLandmarker on single frames with increasing timestamps.
+
+    ``running_mode`` "video" (default) tracks between frames; "image" detects afresh on every
+    frame (no tracking state, slower). Timestamps must increase in both, so that one estimator
+    can be switched between them in a benchmark without changing its callers.
+    """
 
     def __init__(
         self,
@@ -138,16 +167,23 @@ class PoseEstimator:
         min_presence_confidence: float = 0.5,
         min_tracking_confidence: float = 0.5,
         min_visibility: float = 0.0,
+        running_mode: str = "video",
     ) -> None:
+        if running_mode not in RUNNING_MODES:
+            raise ValueError(f"running_mode must be one of {RUNNING_MODES}, not {running_mode!r}")
         check_pose_model(model_path)
         # Imported here: mediapipe is heavy and only the pose path needs it.
         import mediapipe as mp
         from mediapipe.tasks.python import BaseOptions, vision
 
         self._mp = mp
+        self.model_path = Path(model_path)
+        self.running_mode = running_mode
         options = vision.PoseLandmarkerOptions(
             base_options=BaseOptions(model_asset_path=str(model_path)),
-            running_mode=vision.RunningMode.VIDEO,
+            running_mode=(
+                vision.RunningMode.VIDEO if running_mode == "video" else vision.RunningMode.IMAGE
+            ),
             num_poses=1,
             min_pose_detection_confidence=min_detection_confidence,
             min_pose_presence_confidence=min_presence_confidence,
@@ -174,7 +210,10 @@ class PoseEstimator:
         image = self._mp.Image(
             image_format=self._mp.ImageFormat.SRGB, data=np.ascontiguousarray(img)
         )
-        result = self._landmarker.detect_for_video(image, ts)
+        if self.running_mode == "video":
+            result = self._landmarker.detect_for_video(image, ts)
+        else:
+            result = self._landmarker.detect(image)
         self._last_ts = ts
         t = ts / 1000.0
         if not result.pose_world_landmarks:
@@ -222,7 +261,7 @@ class MediaPipePoseSource(PoseSource):
         width: int | None = None,
         height: int | None = None,
         clock: Callable[[], float] = time.monotonic,
-        **estimator_options: float,
+        **estimator_options: Any,
     ) -> None:
         import cv2
 

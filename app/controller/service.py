@@ -68,9 +68,10 @@ from app.controller.loop import (
     ReplayPoseInput,
     ReplayWizard,
     RobotPerformer,
-    VideoPoseInput,
+    ThreadedVideoPoseInput,
 )
 from app.controller.modes import make_mode, validate_mode
+from app.controller.pose import DEFAULT_POSE_MODEL, model_path_for
 from app.controller.recorder import EpisodeRecorder, json_safe, leftover_incomplete
 from app.controller.robot import Clock, MonotonicClock, Robot
 from app.domain.diversion import DiversionParams
@@ -115,6 +116,7 @@ class Controller:
         live_period_s: float = 0.05,
         browser_max_age_s: float = browser_camera.DEFAULT_MAX_AGE_S,
         browser_period_s: float = browser_camera.DEFAULT_PERIOD_S,
+        pose_model: str = DEFAULT_POSE_MODEL,
     ) -> None:
         self.db = db
         self.clock = clock or MonotonicClock()
@@ -129,11 +131,18 @@ class Controller:
             self.performer_robot.set_stiffness(0.0)
         self._live_pose: PoseInput | None = None
         self.browser_camera: browser_camera.BrowserCamera | None = None
+        self.pose_thread: ThreadedVideoPoseInput | None = None
+        self.pose_model = pose_model
+        model_path = model_path_for(pose_model)
         if pose in ("camera", "video"):
-            self._live_pose = VideoPoseInput(camera if pose == "camera" else str(video))
+            # Capture and pose in their own thread: a step never waits for the model.
+            self.pose_thread = ThreadedVideoPoseInput(
+                camera if pose == "camera" else str(video), model_path, self.clock
+            )
+            self._live_pose = self.pose_thread
         elif pose == "browser":
             self.browser_camera = browser_camera.BrowserCamera(
-                self.clock, browser_max_age_s, browser_period_s
+                self.clock, browser_max_age_s, browser_period_s, model_path
             )
             self._live_pose = self.browser_camera
         self.loop = ControlLoop(self.puppet, None, None, self.clock, LoopConfig())
@@ -304,6 +313,14 @@ class Controller:
                 ok = sample is not None and sample.ok
                 s["pose_ok"] = ok
                 s["observation"] = sample.observation().tolist() if ok else None
+        if self.pose_thread is not None:
+            s["pose_thread"] = self.pose_thread.status()
+            if not self.running:
+                newest = self.pose_thread.newest()
+                if newest is not None and newest.ok:
+                    s["pose_ok"], s["observation"] = True, newest.observation().tolist()
+                else:
+                    s["pose_ok"], s["observation"] = False, None
         obs = s.get("observation")
         s.update(
             running=self.running,
@@ -560,7 +577,7 @@ def main(argv: list[str] | None = None) -> int:
     controller = Controller(
         db, args.robot, args.robot_url, args.performer_url, args.pose, args.video, args.camera,
         watchdog_s=args.watchdog, browser_max_age_s=args.browser_max_age,
-        browser_period_s=args.browser_period,
+        browser_period_s=args.browser_period, pose_model=get_settings().pose_model,
     )  # fmt: skip
     try:
         settings = get_settings()
