@@ -82,9 +82,7 @@ def refinement_table(ref: dict[str, Any]) -> str:
         hb, ha = v["rbf_gap_before_held_out"], v["rbf_gap_after_held_out"]
         params = ", ".join(f"{k} = {_g(x, 4)}" for k, x in v["parameters"].items())
         others = ", ".join(
-            f"{k} {_g(b[k])} → {_g(a[k])} {units[k].split(' ')[0]}"
-            for k in a
-            if k != "RBF-2"
+            f"{k} {_g(b[k])} → {_g(a[k])} {units[k].split(' ')[0]}" for k in a if k != "RBF-2"
         )
         t = v["target"]
         met = "yes" if t.get("gap_halved") and t.get("e_imit_within_5_percent") else "no"
@@ -96,6 +94,15 @@ def refinement_table(ref: dict[str, Any]) -> str:
             f"(halved: {'yes' if t.get('gap_halved') else 'no'}; e_imit within 5 %: "
             f"{'yes' if t.get('e_imit_within_5_percent') else 'no'}) |"
         )
+    for method, v in ref.items():
+        test = (v.get("calibration") or {}).get("gap_test")
+        if test:
+            rows.append("")
+            said = test["text"] in v["summary"]
+            rows.append(
+                f"{method}: {v['summary']}"
+                + ("." if said else f" (calibration half: {test['text']}).")
+            )
     first = next(iter(ref.values()))
     target = ", ".join(f"{k} {x:.3g}" for k, x in first["target"]["values"].items())
     rows.append("")

@@ -545,6 +545,8 @@ def _report(
             "screening_id": profile["screening_id"],
             "target": card["target"],
             "parameters": card["parameters"],
+            "summary": card["summary"],
+            **({"calibration": card["calibration"]} if "calibration" in card else {}),
             **out,
             "e_imit_before": e_before.get("e_imit_mean"),
             "e_imit_after": e_after.get("e_imit_mean"),
