@@ -486,6 +486,8 @@ def _serve_banner(web: str, controller: str, first_run: Path | None) -> str:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
+    import gc
+
     import uvicorn
 
     s = get_settings()
@@ -500,6 +502,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
     class Server(uvicorn.Server):
         async def startup(self, sockets=None) -> None:  # type: ignore[no-untyped-def]
             await super().startup(sockets)
+            # The objects alive once the app is up (modules, routes, the ORM's registry) stay
+            # for the process's life: out of the collector's sight, a full collection walks
+            # only what requests made, so it pauses every request a few times less long.
+            gc.freeze()
             # Again after uvicorn's own start-up lines: the last thing on screen.
             print(banner, flush=True)
 

@@ -13,6 +13,11 @@ import httpx
 
 from app import signing
 
+# One TLS context for every request: httpx builds one per call otherwise (loading the CA
+# bundle), ~20-35 ms of CPU on the web server per proxied controller call, also over plain
+# http. The same defaults as ``verify=True``.
+_TLS = httpx.create_ssl_context()
+
 
 class ControllerClient:
     def __init__(self, base_url: str, secret: str) -> None:
@@ -32,16 +37,18 @@ class ControllerClient:
         body = b"" if payload is None else json.dumps(payload).encode()
         return httpx.post(
             self.base + path, content=body, headers=self._headers("POST", path, body),
-            timeout=timeout,
+            timeout=timeout, verify=_TLS,
         )  # fmt: skip
 
     def get(self, path: str, timeout: float = 2) -> httpx.Response:
-        return httpx.get(self.base + path, headers=self._headers("GET", path, b""), timeout=timeout)
+        return httpx.get(
+            self.base + path, headers=self._headers("GET", path, b""), timeout=timeout, verify=_TLS
+        )
 
     @asynccontextmanager
     async def stream(self, path: str) -> AsyncIterator[httpx.Response]:
         async with (
-            httpx.AsyncClient(timeout=None) as client,
+            httpx.AsyncClient(timeout=None, verify=_TLS) as client,
             client.stream("GET", self.base + path, headers=self._headers("GET", path, b"")) as r,
         ):
             yield r

@@ -144,9 +144,7 @@ def submit_rating(
                 s.add(r)
                 s.flush()
                 if close_open_rating and episode_id is not None:
-                    from app.services.runner import close_rating_in
-
-                    close_rating_in(s, session_id, episode_id)
+                    _close_open_rating(sess, episode_id)
                 audit.record(
                     s,
                     actor,
@@ -162,6 +160,17 @@ def submit_rating(
             if attempt == 1:
                 raise
     raise AssertionError("unreachable")
+
+
+def _close_open_rating(sess: StudySession, episode_id: int) -> None:
+    """The tablet locks again if it showed the rating of ``episode_id``: the domain's
+    ``close_rating`` (app.domain.session_flow), applied to the one fact it reads and writes.
+    Loading the whole session's facts for it (runner.close_rating_in: the plan, every trial,
+    episode and rating of the session) was the largest part of the submit's transaction."""
+    state = sess.state or {}
+    opened = state.get("open_rating")
+    if opened and opened.get("episode_id") == episode_id:
+        sess.state = {**state, "open_rating": None}
 
 
 def _owner(s: Session, episode_id: int) -> int | None:

@@ -25,6 +25,7 @@ import base64
 import hashlib
 import hmac
 import secrets
+import threading
 from typing import Any
 
 from sqlalchemy import select, update
@@ -147,27 +148,61 @@ def pairing_status(db: Database, session_id: int, secret: str) -> dict[str, Any]
         }
 
 
+def _token_row(s: Session, token: str) -> TabletToken:
+    row = s.scalar(select(TabletToken).where(TabletToken.token_sha256 == _digest(token)))
+    if row is None or row.revoked_at is not None:
+        raise NotFound(UNKNOWN_TOKEN)
+    return row
+
+
+def _seen_due(row: TabletToken) -> bool:
+    return (
+        row.last_seen_at is None
+        or (utcnow() - as_utc(row.last_seen_at)).total_seconds() >= SEEN_EVERY_S
+    )
+
+
+# "Seen" marks waiting to be written, per database, and the one poll writing them. Under load
+# the polls would otherwise queue one write each on the database's write lock (behind the
+# ratings), each holding a server thread meanwhile; a poll that finds another poll writing
+# leaves its mark to that write or the next.
+_seen_pending: dict[str, set[int]] = {}
+_seen_guard = threading.Lock()
+_seen_writer = threading.Lock()
+
+
+def _mark_seen(db: Database, token_id: int) -> None:
+    with _seen_guard:
+        _seen_pending.setdefault(db.url, set()).add(token_id)
+    if not _seen_writer.acquire(blocking=False):
+        return
+    try:
+        with _seen_guard:
+            ids = sorted(_seen_pending.pop(db.url, set()))
+        if not ids:
+            return
+        with db.write() as s:
+            s.execute(
+                update(TabletToken)
+                .where(TabletToken.id.in_(ids))
+                .values(last_seen_at=utcnow())
+                .execution_options(synchronize_session=False)
+            )
+    finally:
+        _seen_writer.release()
+
+
 def tablet_token(db: Database, token: str, seen: bool = False) -> tuple[int, int]:
     """(session id, token row id) of a live tablet token; NotFound for any other.
 
     ``seen``: a poll; refresh the token's ``last_seen_at`` if it is older than
     :data:`SEEN_EVERY_S` (one conditional write every few seconds, none in between)."""
     with db.read() as s:
-        row = s.scalar(select(TabletToken).where(TabletToken.token_sha256 == _digest(token)))
-    if row is None or row.revoked_at is not None:
-        raise NotFound(UNKNOWN_TOKEN)
-    now = utcnow()
-    if seen and (
-        row.last_seen_at is None or (now - as_utc(row.last_seen_at)).total_seconds() >= SEEN_EVERY_S
-    ):
-        with db.write() as s:
-            s.execute(
-                update(TabletToken)
-                .where(TabletToken.id == row.id)
-                .values(last_seen_at=now)
-                .execution_options(synchronize_session=False)
-            )
-    return row.session_id, row.id
+        row = _token_row(s, token)
+        sid, token_id, due = row.session_id, row.id, seen and _seen_due(row)
+    if due:
+        _mark_seen(db, token_id)
+    return sid, token_id
 
 
 def tablet_session(db: Database, token: str) -> int:
@@ -183,36 +218,29 @@ def _state(s: Session, session_id: int) -> dict[str, Any]:
     return (sess.state or {}) if sess else {}
 
 
-def _open_rating(db: Database, session_id: int) -> dict[str, Any] | None:
-    with db.read() as s:
-        return _state(s, session_id).get("open_rating")
-
-
 def _open_questionnaire(db: Database, session_id: int) -> list[str]:
     with db.read() as s:
         return list(_state(s, session_id).get("open_questionnaire") or [])
 
 
-def _rating_text(db: Database, session_id: int) -> dict[str, Any]:
+def _rating_text(s: Session, session_id: int) -> dict[str, Any]:
     """The study's rating question and its scale's anchors, as the tablet shows them."""
-    with db.read() as s:
-        sess = s.get(StudySession, session_id)
-        study = s.get(Study, sess.study_id) if sess else None
-        cfg = StudyConfig.model_validate((study.config if study else None) or {})
+    sess = s.get(StudySession, session_id)
+    study = s.get(Study, sess.study_id) if sess else None
+    cfg = StudyConfig.model_validate((study.config if study else None) or {})
     return {"question": cfg.rating_question, "anchors": cfg.anchors_by_value()}
+
+
+def _answered_in(s: Session, session_id: int) -> list[str]:
+    items = s.scalars(
+        select(Rating.item).where(Rating.session_id == session_id, Rating.episode_id.is_(None))
+    )
+    return sorted(set(items))
 
 
 def _answered(db: Database, session_id: int) -> list[str]:
     with db.read() as s:
-        return sorted(
-            set(
-                s.scalars(
-                    select(Rating.item).where(
-                        Rating.session_id == session_id, Rating.episode_id.is_(None)
-                    )
-                )
-            )
-        )
+        return _answered_in(s, session_id)
 
 
 # Audit events that do not move the session on: (re)pairing the tablet.
@@ -278,69 +306,99 @@ def _guided_instruction(db: Database, session_id: int) -> str | None:
 def tablet_state(db: Database, token: str) -> dict[str, Any]:
     """What the tablet shows now: the open questionnaire, else the open rating, else the
     answer just given (while it may be changed), else the guided trial's instruction, else the
-    closing screen once the session is over, else a lock. Each poll counts as "seen"."""
-    sid, _ = tablet_token(db, token, seen=True)
-    blocks = _open_questionnaire(db, sid)
+    closing screen once the session is over, else a lock. Each poll counts as "seen".
+
+    One read transaction answers the poll (the guided trial's step aside, which derives the
+    session view); the "seen" write, when due, comes after it."""
+    guided = False
+    with db.read() as s:
+        row = _token_row(s, token)
+        sid, token_id, due = row.session_id, row.id, _seen_due(row)
+        out = _state_in(s, sid)
+        if out is None:
+            sess = s.get(StudySession, sid)
+            # Only HBF collection has guided trials: other studies skip deriving the step.
+            study = s.get(Study, sess.study_id) if sess else None
+            guided = study is not None and study.kind == "hbf_collection"
+    if due:
+        _mark_seen(db, token_id)
+    if out is not None:
+        return out
+    instruction = _guided_instruction(db, sid) if guided else None
+    return {"open": False, "instruction": instruction} if instruction else {"open": False}
+
+
+def _state_in(s: Session, sid: int) -> dict[str, Any] | None:
+    """:func:`tablet_state` in the poll's transaction; None: locked, or a guided trial's
+    instruction (which the caller derives outside it)."""
+    st = _state(s, sid)
+    blocks = list(st.get("open_questionnaire") or [])
     if blocks:
         return {
             "open": True,
             "questionnaire": [get_block(b).to_dict() for b in blocks],
-            "answered": _answered(db, sid),
+            "answered": _answered_in(s, sid),
         }
-    open_ = _open_rating(db, sid)
-    if not open_:
-        ch = changeable_rating(db, sid)
-        if ch is not None and ch.episode_id is not None:
-            return {
-                "open": False,
-                "episode_id": ch.episode_id,
-                "item": ch.item,
-                **_rating_text(db, sid),
-                "answer": {"value": ch.value, "rating_id": ch.id, "changeable": True},
-            }
-        with db.read() as s:
-            sess = s.get(StudySession, sid)
-            status = sess.status if sess else None
-            # Only HBF collection has guided trials: other studies skip deriving the step.
-            study = s.get(Study, sess.study_id) if sess else None
-            guided = study is not None and study.kind == "hbf_collection"
-            consented = sess is not None and sess.consented_at is not None
-            consent_text = StudyConfig.model_validate(
-                (study.config if study else None) or {}
-            ).consent_text
-        if status in ("completed", "ended_early"):
-            return {"open": False, "finished": True}
-        if not consented and consent_text and status not in ("completed", "ended_early"):
-            # Before consent the participant reads the study's consent text on the tablet
-            # while the experimenter goes through it; consent itself is recorded at the desk.
-            return {"open": False, "consent": consent_text}
-        instruction = _guided_instruction(db, sid) if guided else None
-        return {"open": False, "instruction": instruction} if instruction else {"open": False}
-    return {
-        "open": True,
-        "episode_id": open_["episode_id"],
-        "item": open_.get("item", "performance"),
-        **_rating_text(db, sid),
-    }
+    open_ = st.get("open_rating")
+    if open_:
+        return {
+            "open": True,
+            "episode_id": open_["episode_id"],
+            "item": open_.get("item", "performance"),
+            **_rating_text(s, sid),
+        }
+    ch = _changeable(s, sid)
+    if ch is not None and ch.episode_id is not None:
+        return {
+            "open": False,
+            "episode_id": ch.episode_id,
+            "item": ch.item,
+            **_rating_text(s, sid),
+            "answer": {"value": ch.value, "rating_id": ch.id, "changeable": True},
+        }
+    sess = s.get(StudySession, sid)
+    status = sess.status if sess else None
+    study = s.get(Study, sess.study_id) if sess else None
+    consented = sess is not None and sess.consented_at is not None
+    consent_text = StudyConfig.model_validate((study.config if study else None) or {}).consent_text
+    if status in ("completed", "ended_early"):
+        return {"open": False, "finished": True}
+    if not consented and consent_text:
+        # Before consent the participant reads the study's consent text on the tablet
+        # while the experimenter goes through it; consent itself is recorded at the desk.
+        return {"open": False, "consent": consent_text}
+    return None
 
 
 def rate(
-    db: Database, token: str, value: int, client_request_id: str, episode_id: int
+    db: Database,
+    token: str,
+    value: int,
+    client_request_id: str,
+    episode_id: int,
+    checked: tuple[int, int] | None = None,
 ) -> RatingResult:
     """The tablet's rating of ``episode_id``; closes the open rating so the tablet locks.
 
     While the experimenter has not moved on (:func:`_changeable`), a new answer to the rating
-    just given changes it: a new row superseding the earlier one."""
-    sid, token_id = tablet_token(db, token)
-    open_ = _open_rating(db, sid)
-    item = (open_ or {}).get("item", "performance")
-    is_open = open_["episode_id"] == episode_id if open_ else False
-    change = None if is_open else changeable_rating(db, sid)
-    if change is not None and change.episode_id == episode_id:
-        item = change.item
-    else:
-        change = None
+    just given changes it: a new row superseding the earlier one. ``checked``: (session id,
+    token row id) of ``token`` as :func:`tablet_token` answered just before (the web layer
+    checks the token before it parses the body), so it is not looked up twice.
+
+    What decides how the answer is stored is read in one transaction, then stored in one."""
     with db.read() as s:
+        if checked is None:
+            row = _token_row(s, token)
+            checked = (row.session_id, row.id)
+        sid, token_id = checked
+        open_ = _state(s, sid).get("open_rating")
+        item = (open_ or {}).get("item", "performance")
+        is_open = open_["episode_id"] == episode_id if open_ else False
+        change = None if is_open else _changeable(s, sid)
+        if change is not None and change.episode_id == episode_id:
+            item = change.item
+        else:
+            change = None
         answered = not is_open and latest_answer(s, sid, episode_id, item) is not None
     # Not open (any more) and not changeable: only a retry of a stored answer is answered.
     return submit_rating(

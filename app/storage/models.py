@@ -237,6 +237,8 @@ class AuditEvent(Base):
     details: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     prev_hash: Mapped[str] = mapped_column(String(64))
     hash: Mapped[str] = mapped_column(String(64))
+    # The tablet's polls walk one session's newest events back (services.tablet._changeable).
+    __table_args__ = (Index("ix_audit_event_target", "target", "id"),)
 
 
 JOB_STATUSES = ("queued", "running", "done", "failed", "cancelled")

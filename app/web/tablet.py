@@ -12,6 +12,7 @@ by the tablet's polls.
 
 from __future__ import annotations
 
+import functools
 import io
 from collections.abc import Callable, Coroutine
 from typing import Annotated, Any
@@ -44,7 +45,10 @@ class _TokenFirstRoute(APIRoute):
             token = request.path_params.get("token")
             if token is not None and request.method == "POST":
                 try:
-                    await run_in_threadpool(tablets.tablet_token, request.app.state.db, token)
+                    # Kept for the route, which need not look the token up again.
+                    request.state.tablet = await run_in_threadpool(
+                        tablets.tablet_token, request.app.state.db, token
+                    )
                 except NotFound as e:
                     return JSONResponse({"detail": str(e)}, status_code=404)
             return await handler(request)
@@ -142,8 +146,9 @@ def tablet_state(token: str, db: DbDep) -> dict[str, Any]:
         409: {"model": ErrorOut, "description": "no rating open for this episode"},
     },
 )
-def tablet_rate(token: str, body: TabletRating, db: DbDep) -> JSONResponse:
-    res = tablets.rate(db, token, body.value, body.client_request_id, body.episode_id)
+def tablet_rate(request: Request, token: str, body: TabletRating, db: DbDep) -> JSONResponse:
+    checked = getattr(request.state, "tablet", None)
+    res = tablets.rate(db, token, body.value, body.client_request_id, body.episode_id, checked)
     return JSONResponse(res.rating, status_code=201 if res.created else 200)
 
 
@@ -201,6 +206,9 @@ class RatingOpened(BaseModel):
     open_rating: OpenRating
 
 
+# The session page asks for the link's status every 1.5 s: the same link's QR code (pure
+# Python, holding the interpreter lock for milliseconds) is drawn once, not on every ask.
+@functools.lru_cache(maxsize=256)
 def _qr_svg(url: str) -> str:
     buf = io.BytesIO()
     segno.make(url, error="m").save(buf, kind="svg", scale=5, xmldecl=False, svgns=True)
