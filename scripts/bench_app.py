@@ -47,11 +47,11 @@ def _login(client, db) -> None:
 
     from app.web.auth import create_user
 
-    create_user(db, "bench", "bench-password-1", "experimenter", actor="bench")
+    create_user(db, "bench", "lab day passphrase 1", "experimenter", actor="bench")
     token = re.search(r'name="login_csrf" value="([^"]+)"', client.get("/login").text).group(1)
     r = client.post(
         "/login",
-        data={"username": "bench", "password": "bench-password-1", "login_csrf": token},
+        data={"username": "bench", "password": "lab day passphrase 1", "login_csrf": token},
         follow_redirects=False,
     )
     assert r.status_code == 303, r.text
