@@ -63,7 +63,6 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 import httpx  # noqa: E402
-import numpy as np  # noqa: E402
 from pydantic import BaseModel, Field  # noqa: E402
 
 TABLET_POLL_S = 0.7  # static/tablet.js POLL_MS
@@ -367,15 +366,9 @@ def generate(plan_path: Path, out_path: Path) -> None:
 
 
 def _stats(values: list[float]) -> dict[str, float]:
-    if not values:
-        return {"n": 0}
-    v = np.asarray(values, dtype=np.float64)
-    return {
-        "n": int(v.size),
-        "p50": round(float(np.percentile(v, 50)), 2),
-        "p99": round(float(np.percentile(v, 99)), 2),
-        "max": round(float(v.max()), 2),
-    }
+    from tests.harness.load import _stats as load_stats  # the load test's percentiles
+
+    return load_stats(values)
 
 
 def _cpu_s(pid: int) -> float:
