@@ -520,3 +520,20 @@ def test_controller_video_source_runs_in_its_own_thread(imported_db, pose_model,
     # Between episodes the live view shows the newest pose: a plausible forearm.
     wrist, elbow = np.array(st["skeleton"]["wrist"]), np.array(st["skeleton"]["elbow"])
     assert 0.12 < np.linalg.norm(wrist - elbow) < 0.40
+
+
+def test_controller_pose_in_step_estimates_inside_the_step(imported_db, pose_model, person_video):  # noqa: F811
+    """``--pose-in-step``: no pose thread; the step's own capture and estimate give the pose."""
+    from app.controller.loop import VideoPoseInput
+    from app.controller.service import Controller
+
+    c = Controller(imported_db, "sim", None, None, "video", str(person_video), None,
+                   pose_in_step=True)  # fmt: skip
+    try:
+        assert c.pose_thread is None and isinstance(c._live_pose, VideoPoseInput)
+        frame = c._live_pose.capture(0.0)
+        sample = c._live_pose.estimate(frame, 0.0)
+        assert sample is not None and sample.ok
+        assert 0.12 < np.linalg.norm(np.asarray(sample.wrist) - np.asarray(sample.elbow)) < 0.40
+    finally:
+        c.close()

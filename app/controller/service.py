@@ -69,6 +69,7 @@ from app.controller.loop import (
     ReplayWizard,
     RobotPerformer,
     ThreadedVideoPoseInput,
+    VideoPoseInput,
 )
 from app.controller.modes import make_mode, validate_mode
 from app.controller.pose import DEFAULT_POSE_MODEL, model_path_for
@@ -117,6 +118,7 @@ class Controller:
         browser_max_age_s: float = browser_camera.DEFAULT_MAX_AGE_S,
         browser_period_s: float = browser_camera.DEFAULT_PERIOD_S,
         pose_model: str = DEFAULT_POSE_MODEL,
+        pose_in_step: bool = False,
     ) -> None:
         self.db = db
         self.clock = clock or MonotonicClock()
@@ -134,11 +136,14 @@ class Controller:
         self.pose_thread: ThreadedVideoPoseInput | None = None
         self.pose_model = pose_model
         model_path = model_path_for(pose_model)
-        if pose in ("camera", "video"):
+        source = camera if pose == "camera" else str(video)
+        if pose in ("camera", "video") and pose_in_step:
+            # Each step captures and estimates itself: the freshest pose a step can have, but a
+            # slow estimate makes the step late (README, benchmarks).
+            self._live_pose = VideoPoseInput(source, model_path)
+        elif pose in ("camera", "video"):
             # Capture and pose in their own thread: a step never waits for the model.
-            self.pose_thread = ThreadedVideoPoseInput(
-                camera if pose == "camera" else str(video), model_path, self.clock
-            )
+            self.pose_thread = ThreadedVideoPoseInput(source, model_path, self.clock)
             self._live_pose = self.pose_thread
         elif pose == "browser":
             self.browser_camera = browser_camera.BrowserCamera(
@@ -566,6 +571,11 @@ def main(argv: list[str] | None = None) -> int:
         "--browser-period", type=float, default=browser_camera.DEFAULT_PERIOD_S,
         help="--pose browser: seconds between the frames the camera page sends",
     )  # fmt: skip
+    p.add_argument(
+        "--pose-in-step", action="store_true",
+        help="--pose camera|video: capture and estimate inside each step instead of in the pose "
+        "thread (a fresher pose, but a slow estimate makes the step late)",
+    )  # fmt: skip
     p.add_argument("--log-level", default=None, help="debug | info | warning | error")
     args = p.parse_args(argv)
     from app.logs import configure
@@ -578,6 +588,7 @@ def main(argv: list[str] | None = None) -> int:
         db, args.robot, args.robot_url, args.performer_url, args.pose, args.video, args.camera,
         watchdog_s=args.watchdog, browser_max_age_s=args.browser_max_age,
         browser_period_s=args.browser_period, pose_model=get_settings().pose_model,
+        pose_in_step=args.pose_in_step,
     )  # fmt: skip
     try:
         settings = get_settings()
