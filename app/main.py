@@ -5,14 +5,16 @@ from __future__ import annotations
 import logging
 import tempfile
 import threading
-from collections.abc import AsyncIterator, Awaitable, Callable
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 from urllib.parse import quote
 
-from fastapi import Depends, FastAPI, Request, Response
+from fastapi import Depends, FastAPI, Request
 from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.datastructures import MutableHeaders
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.config import ROOT, Settings, get_settings
 from app.services import archive
@@ -74,18 +76,7 @@ def create_app(settings: Settings | None = None, db: Database | None = None) -> 
 
     errors.install(application)
 
-    @application.middleware("http")
-    async def _security_headers(
-        request: Request, call_next: Callable[[Request], Awaitable[Response]]
-    ) -> Response:
-        response = await call_next(request)
-        h = response.headers
-        h.setdefault("X-Content-Type-Options", "nosniff")
-        h.setdefault("Referrer-Policy", "no-referrer")
-        h.setdefault("X-Frame-Options", "DENY")
-        # Everything is ours, the vendored API docs page included.
-        h.setdefault("Content-Security-Policy", CSP)
-        return response
+    application.add_middleware(SecurityHeaders)
 
     @application.exception_handler(auth.LoginRequired)
     async def _to_login(request: Request, _exc: auth.LoginRequired) -> RedirectResponse:
@@ -123,6 +114,37 @@ def create_app(settings: Settings | None = None, db: Database | None = None) -> 
     build = application.build_middleware_stack
     application.build_middleware_stack = lambda: errors.JsonTooLarge(build())  # type: ignore[method-assign]
     return application
+
+
+class SecurityHeaders:
+    """The security headers on every HTTP response, as a plain ASGI middleware: a function
+    middleware (``@app.middleware("http")``) runs each request in an extra task with its body
+    streamed through memory channels, which costs a tablet poll a good part of its time."""
+
+    # Everything is ours, the vendored API docs page included.
+    HEADERS = (
+        ("X-Content-Type-Options", "nosniff"),
+        ("Referrer-Policy", "no-referrer"),
+        ("X-Frame-Options", "DENY"),
+        ("Content-Security-Policy", CSP),
+    )
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                headers = MutableHeaders(scope=message)
+                for name, value in self.HEADERS:
+                    headers.setdefault(name, value)
+            await send(message)
+
+        await self.app(scope, receive, with_headers)
 
 
 app = create_app()
