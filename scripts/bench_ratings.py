@@ -169,9 +169,17 @@ async def _post(
     (uvicorn closes them after 5 s; the submits come 5–10 s apart) is retried at once on a new
     one, with the same ``client_request_id``. Counted under "<route> retried"; the latency
     still runs from the scheduled time."""
+    return await _request(rec, route, c, "POST", url, json=body)
+
+
+async def _request(
+    rec: Recorder, route: str, c: httpx.AsyncClient, method: str, url: str, **kw: Any
+) -> httpx.Response | None:
+    """One request, retried once at once when the server had closed its kept-alive
+    connection; None (and a failure recorded) when it cannot be sent."""
     for attempt in range(2):
         try:
-            return await c.post(url, json=body)
+            return await c.request(method, url, **kw)
         except (httpx.ReadError, httpx.RemoteProtocolError, httpx.WriteError) as e:
             if attempt == 1:
                 rec.fail(route, f"{type(e).__name__}: {e}")
@@ -187,20 +195,10 @@ async def _timed(
     rec: Recorder, route: str, c: httpx.AsyncClient, method: str, url: str, code: int, **kw: Any
 ) -> httpx.Response | None:
     t0 = time.monotonic()
-    for attempt in range(2):
-        try:
-            r = await c.request(method, url, **kw)
-            break
-        except (httpx.ReadError, httpx.RemoteProtocolError, httpx.WriteError) as e:
-            # A kept-alive connection the server closed while idle: retried at once, as a
-            # browser does (opening a rating again is harmless: it is already open).
-            if attempt == 1:
-                rec.fail(route, f"{type(e).__name__}: {e}")
-                return None
-            rec.add(f"{route} retried", 0.0)
-        except httpx.HTTPError as e:
-            rec.fail(route, f"{type(e).__name__}: {e}")
-            return None
+    # Retried as a browser does (opening a rating again is harmless: it is already open).
+    r = await _request(rec, route, c, method, url, **kw)
+    if r is None:
+        return None
     rec.add(route, (time.monotonic() - t0) * 1e3)
     if r.status_code != code:
         rec.fail(route, f"{r.status_code}: {r.text[:160]}")
