@@ -242,6 +242,13 @@ def cmd_run_job(args: argparse.Namespace) -> int:
     return 0 if job["status"] in ("done", "cancelled") else 1
 
 
+def _tracking_speed(value: str) -> float:
+    try:
+        return float(value)
+    except ValueError:
+        raise UsageError(f"--tracking-speed is a fraction in (0, 1], not {value!r}") from None
+
+
 def cmd_screen(args: argparse.Namespace) -> int:
     import json
 
@@ -252,7 +259,10 @@ def cmd_screen(args: argparse.Namespace) -> int:
         study_id = int(args.against)
     except ValueError:
         raise UsageError("models and --against are ids (numbers)") from None
-    profile = screen(_db(), model_ids, study_id, args.condition, actor="cli")
+    profile = screen(
+        _db(), model_ids, study_id, args.condition, actor="cli",
+        tracking_speed=_tracking_speed(args.tracking_speed),
+    )  # fmt: skip
     print(
         f"screening {profile['screening_id']}: {len(model_ids)} model(s) on "
         f"{profile['n_streams']} {profile['condition']} streams of study {study_id}"
@@ -291,7 +301,10 @@ def cmd_refine(args: argparse.Namespace) -> int:
     rbfs = args.rbf
     if from_study is not None:
         rbfs = influential_rbfs(db, from_study, AnalysisSettings())
-    out = refine(db, model_id, study_id, args.method, rbfs, actor="cli", condition=args.condition)
+    out = refine(
+        db, model_id, study_id, args.method, rbfs, actor="cli", condition=args.condition,
+        tracking_speed=_tracking_speed(args.tracking_speed),
+    )  # fmt: skip
     print(
         f"model {out['model_id']}: model {model_id} refined by {out['method']} toward "
         f"{', '.join(out['target']['rbfs'])} of study {study_id} ({out['parameters']}); "
@@ -623,6 +636,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="which episodes' streams (default: wizard_of_oz of an evaluation study, natural "
         "of an HBF collection study)",
     )
+    sp.add_argument(
+        "--tracking-speed",
+        default="1",
+        help="the simulated arm follows its commands at this fraction of its joint speed "
+        "limits (default 1: the controller's robot; reproduce fits the recorded robot's)",
+    )
     sp.add_argument("--json", help="also write the profile to this file")
     sp.set_defaults(func=cmd_screen)
 
@@ -643,6 +662,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--condition",
         help="whose streams and robot (default: wizard_of_oz of an evaluation study, natural "
         "of an HBF collection study)",
+    )
+    sp.add_argument(
+        "--tracking-speed",
+        default="1",
+        help="the simulated arm follows its commands at this fraction of its joint speed "
+        "limits (default 1: the controller's robot; reproduce fits the recorded robot's)",
     )
     sp.add_argument("--json", help="also write the comparison to this file")
     sp.set_defaults(func=cmd_refine)

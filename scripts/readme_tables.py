@@ -67,6 +67,39 @@ def screening_table(scr: dict[str, Any]) -> str:
         f"dataset, joint RMSE to the recorded robot): {floor}; all "
         f"{fl['all']['rmse_mean']:.3f} rad. The validation took {scr['seconds']:.1f} s."
     )
+    cal = scr.get("calibrated")
+    if cal:
+        tr = cal["tracking"]
+        rows += ["", calibrated_table(scr, cal)]
+        full, fit = tr["rmse_full_speed"], tr["rmse_fitted"]
+        rows.append("")
+        rows.append(
+            f"Tracking speed fitted on the joints of the calibration half "
+            f"({len(tr['calibration_participants'])} participants' recorded BC runs): "
+            f"{tr['tracking_speed']:g} × the joint speed limits. Joint RMSE at full speed → "
+            f"fitted: calibration half {full['calibration']:.3f} → {fit['calibration']:.3f} "
+            f"rad, held-out half {full['held_out']:.3f} → {fit['held_out']:.3f} rad."
+        )
+    return "\n".join(rows)
+
+
+def calibrated_table(scr: dict[str, Any], cal: dict[str, Any]) -> str:
+    rows = [
+        "| RBF | full speed: MAE, same conclusion | fitted tracking: r (n), MAE | predicted mean "
+        "BC (natural; guided) | predicted WoZ − BC (natural; guided) | same conclusion |",
+        "|---|---|---|---|---|---|",
+    ]
+    for rid, v in cal["rbf"].items():
+        u = scr["rbf"][rid]
+        bp = v.get("by_policy", {})
+        pred = "; ".join(_g(bp.get(k, {}).get("predicted_mean")) for k in POLICIES)
+        pt = "; ".join(_test(v["predicted_test"].get(k)) for k in POLICIES)
+        r = "n/a" if v["correlation"] is None else f"{v['correlation']:.2f}"
+        rows.append(
+            f"| {rid} | {_g(u['mae'])}, {'yes' if u['same_conclusion'] else 'no'} | {r} "
+            f"({v['n']}), {_g(v['mae'])} | {pred} | {pt} | "
+            f"{'yes' if v['same_conclusion'] else 'no'} |"
+        )
     return "\n".join(rows)
 
 
@@ -122,9 +155,12 @@ def main(argv: list[str] | None = None) -> int:
     if "screening" in r:
         print("### screening validation\n")
         print(screening_table(r["screening"]))
-    if "refinement" in r:
+    if r.get("refinement"):
         print("\n### refinement\n")
         print(refinement_table(r["refinement"]))
+    if r.get("refinement_calibrated_tracking"):
+        print("\n### refinement, arm tracking at the fitted speed\n")
+        print(refinement_table(r["refinement_calibrated_tracking"]))
     return 0
 
 

@@ -182,7 +182,12 @@ def test_reproduce_fills_bc(published_dir, tmp_path):
         )
         == 0
     )
-    bc = json.loads((out / "results.json").read_text())["bc"]
+    results = json.loads((out / "results.json").read_text())
+    tracking = results["screening"]["calibrated"]["tracking"]
+    assert 0 < tracking["tracking_speed"] <= 1 and tracking["calibration_participants"]
+    if tracking["tracking_speed"] != 1.0:  # the refinements are run in that arm too
+        assert set(results["refinement_calibrated_tracking"]) == {"time_scale", "weighting"}
+    bc = results["bc"]
     assert bc["epochs"] == 2 and bc["seeds"] == [0, 1] and bc["train_seconds"] > 0
     for d in ("natural", "guided"):
         assert len(bc[d]["per_participant"]) == 16 and len(bc["per_seed"][d]) == 2

@@ -13,6 +13,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 from pathlib import Path
 
+import markupsafe
 import numpy as np
 import pytest
 from sqlalchemy import func, select
@@ -163,6 +164,28 @@ def test_time_scaling_toward_a_planted_target_moves_rbf2(db, parent, streams, be
         assert abs(c) < tol, (rid, c)
 
 
+def test_a_reach_already_slower_than_the_target_is_not_slowed(db, parent, streams, before):
+    """A target reliably faster than the policy (its own RBF-2 doubled): time-scaling can only
+    slow a reach, so s stays 1 and the card says so; nothing but s = 1 is simulated."""
+    policy = bc_jobs.load_model(db, parent)
+    fast = {w: None if v is None else 2.0 * v for w, v in before["RBF-2"].items()}
+    calib, _ = refinement.split_participants(list(fast))
+    cal = refinement.calibrate_time_scale(policy, streams, "fistbump", fast, calib, SETTINGS)
+    assert cal["reach_time_scale"] == 1.0 and cal["gap_test"]["reliable"]
+    assert cal["calibration_gap"] < 0 and "already slower than the target" in cal["not_refined"]
+    assert len(cal["tried"]) == 1
+
+
+def test_the_tracking_speed_is_the_simulated_arms(db, parent, streams):
+    """Calibration and screening of a refinement run in the arm the request names: at a lower
+    tracking speed the same policy's screened reach is slower, per participant on average."""
+    policy = bc_jobs.load_model(db, parent)
+    full = refinement.simulated_values(policy, streams, "fistbump", ["RBF-2"], SETTINGS)
+    slow = refinement.simulated_values(policy, streams, "fistbump", ["RBF-2"], SETTINGS, 0.2)
+    change, n = _mean_change(full["RBF-2"], slow["RBF-2"])
+    assert n >= 8 and change < 0
+
+
 def test_no_reliable_gap_is_not_refined(db, parent, streams, before):
     """A target the calibration half cannot tell from the policy (its own values, and the same
     plus a zero-mean jitter) leaves the reach at its own speed (s = 1) and says why; the
@@ -268,7 +291,11 @@ def test_the_bc_page_says_how_a_model_was_refined(db, parent, time_scaled, clien
     assert f"<b>Refined</b> from model #{parent} by time-scale toward the Wizard-of-Oz" in card
     assert "RBF-2 in Fist-bump BC evaluation (published):" in card
     s = time_scaled["parameters"]["reach_time_scale"]
-    assert f"reach played back at {s:.3f}× speed" in card
+    reason = time_scaled["calibration"].get("not_refined")
+    if reason:  # the parent's reach is no faster than the target's: the card says why
+        assert s == 1.0 and "not slowed:" in card and str(markupsafe.escape(reason)) in card
+    else:
+        assert f"reach played back at {s:.3f}× speed" in card
     parent_card = page.text.split(f'id="model-{parent}"')[1].split("</article>")[0]
     assert "Refined" not in parent_card
 

@@ -300,6 +300,64 @@ def test_the_validation_against_the_recorded_bc_runs(db, tmp_path):
     floor = out["floor_joint_rmse"]
     assert floor["natural_bc"]["n_runs"] == floor["guided_bc"]["n_runs"] == 16
     assert floor["all"]["rmse_mean"] > 0 and floor["unit"] == "rad"
+    cal = out["calibrated"]
+    tracking = cal["tracking"]
+    assert set(cal["rbf"]) == set(out["rbf"])
+    # Fitted on the calibration half alone: the chosen speed is that half's smallest RMSE.
+    tried = {t["tracking_speed"]: t for t in tracking["tried"]}
+    best = min(tried.values(), key=lambda t: t["calibration"])
+    assert tracking["tracking_speed"] == best["tracking_speed"]
+    assert tried[1.0]["calibration"] == pytest.approx(tracking["rmse_full_speed"]["calibration"])
+    assert set(tracking["calibration_participants"]).isdisjoint(tracking["held_out_participants"])
+    for rid, v in cal["rbf"].items():  # the recorded side does not depend on the simulator
+        for c in ("natural_bc", "guided_bc"):
+            assert v["recorded_test"][c] == out["rbf"][rid]["recorded_test"][c]
+    with db.read() as s:
+        sc = s.get(Study, cal["screening_id"]).config["screening"]
+    assert sc["tracking_speed"] == tracking["tracking_speed"]
+
+
+def test_tracking_calibration_recovers_a_planted_speed(db, tmp_path):
+    """Recorded runs made by a planted policy in an arm tracking at 0.4 of its speed limits:
+    the calibration finds 0.4, where the replay is the recorded run exactly, and the held-out
+    half confirms it."""
+    import dataclasses
+
+    policy = planted_policy(*planted_map(3, scale=2.0))
+    mid = register(db, policy, tmp_path, dataset="natural")
+    _, _, streams = screening.human_streams(db, EVALUATION)
+    runs = {}
+    for e in streams:
+        sim = replay_policy(policy, e.arrays["observation"], e.info.step_period, mid, None, 0.4)
+        arrays = {**e.arrays, "joints": sim.arrays()["joints"]}
+        runs[e.label] = dataclasses.replace(e, arrays=arrays)
+    out = screening.calibrate_tracking(db, {"natural": [mid]}, {"natural_bc": runs})
+    assert out["tracking_speed"] == 0.4
+    assert out["rmse_fitted"]["calibration"] == pytest.approx(0, abs=1e-12)
+    assert out["rmse_fitted"]["held_out"] == pytest.approx(0, abs=1e-12)
+    assert out["rmse_full_speed"]["held_out"] > 0.01 and out["improves_held_out"]
+
+
+def test_a_slower_tracking_arm_moves_no_joint_faster_than_it_allows(db):
+    """tracking_speed f: no simulated joint moves more than f × its speed limit per period, and
+    a far command is followed at exactly that rate while it is far."""
+    _, _, streams = screening.human_streams(db, EVALUATION)
+    e = streams[0]
+    policy = planted_policy(*planted_map(scale=5.0))
+    dt = e.info.step_period
+    full = replay_policy(policy, e.arrays["observation"], dt).arrays()["joints"]
+    for f in (0.5, 0.2):
+        joints = replay_policy(policy, e.arrays["observation"], dt, tracking_speed=f).arrays()[
+            "joints"
+        ]
+        steps = np.abs(np.diff(joints, axis=0))
+        # The simulator ticks every 20 ms, so one 50-ms period holds 2 or 3 ticks.
+        assert np.all(steps <= f * kin.SPEED * 0.06 + 1e-12)
+        assert np.max(steps / kin.SPEED) >= f * 0.04 - 1e-12
+        assert not np.allclose(joints, full)
+    for bad in (0.0, 1.5, -1.0):
+        with pytest.raises(ValueError, match="tracking_speed"):
+            replay_policy(policy, e.arrays["observation"], dt, tracking_speed=bad)
 
 
 # -- bad input: 4xx / exit 2, nothing stored -----------------------------------------------------
@@ -346,6 +404,11 @@ def test_bad_input_is_refused_and_nothing_is_stored(db, planted, tmp_path, capsy
         rc, err = _cli(capsys, *argv)
         assert rc == 2, argv
         assert message in err and err.startswith("error:") and "\n" not in err, err
+    for bad in ("0", "1.5", "x", "nan"):
+        rc, err = _cli(
+            capsys, str(planted[0]), "--against", str(EVALUATION), "--tracking-speed", bad
+        )
+        assert rc == 2 and "tracking-speed" in err.replace("_", "-") and "\n" not in err, err
     assert counts(db) == before
     with pytest.raises(NotFound):
         screening.screen(db, [planted[0]], 999999)
@@ -373,9 +436,37 @@ def test_the_api_refuses_bad_requests_before_queueing(db, planted, client_for):
     assert r.status_code == 404 and "model 999999 not found" in r.json()["detail"]
     r = c.post("/api/bc/screenings", json={"model_ids": [planted[0]], "study_id": 2})
     assert r.status_code == 422 and "no default human streams" in r.json()["detail"]
+    for bad in (0, 1.5, "x"):
+        r = c.post(
+            "/api/bc/screenings",
+            json={"model_ids": [planted[0]], "study_id": EVALUATION, "tracking_speed": bad},
+        )
+        assert r.status_code == 422 and "tracking_speed" in str(r.json()["detail"]), r.json()
     assert counts(db) == before
     r = c.get("/api/bc/screenings/999999")
     assert r.status_code == 404
+
+
+def test_the_screen_form_refuses_a_bad_tracking_speed(db, planted, client_for):
+    """The BC page's form: a tracking speed outside (0, 1] comes back as a field error on the
+    page, the other fields kept, and nothing is queued."""
+    c = client_for(db)
+    before = counts(db)
+    for bad in ("0", "2", "fast"):
+        r = c.post(
+            "/bc/screen",
+            data={
+                "model_ids": [str(planted[0])],
+                "study_id": str(EVALUATION),
+                "tracking_speed": bad,
+                "csrf_token": c.cookies["csrf_token"],
+            },
+            follow_redirects=False,
+        )
+        assert r.status_code == 422, r.status_code  # the page again, with the field's error
+        assert 'id="error-tracking_speed"' in r.text and "tracking_speed must be" in r.text
+        assert f'name="tracking_speed" inputmode="decimal" size="5" value="{bad}"' in r.text
+    assert counts(db) == before
 
 
 def test_the_json_twin(db, screened, client_for):

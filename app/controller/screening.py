@@ -20,6 +20,7 @@ from app.controller.loop import ControlLoop, EpisodeResult, LoopConfig, ReplayPo
 from app.controller.modes import PolicyMode
 from app.controller.robot import FakeClock
 from app.controller.sim_pepper import SimulatedPepper
+from app.domain.robots import pepper as kin
 from app.domain.tasks import FISTBUMP
 
 # The arrays of a screened episode, as the recorder stores them (``timings`` are left out: on a
@@ -50,15 +51,22 @@ def replay_policy(
     step_period: float = FISTBUMP.step_period,
     model_id: int | None = None,
     config: LoopConfig | None = None,
+    tracking_speed: float = 1.0,
 ) -> ScreenedRun:
     """Run ``policy`` (a LoadedPolicy) over one recorded (T, 6) pose stream, one pose per period.
 
     The puppet starts at the rest pose, as a live episode does after ``go_home``; the loop's
     defaults (watchdog, speed limit fraction 1, speed fraction 1) are the controller's.
+    ``tracking_speed``: the fraction of its joint speed limits at which the simulated arm
+    follows its commands (1: the controller's own robot; below 1: a robot that tracked more
+    slowly, as fitted to recorded runs by :func:`app.services.screening.calibrate_tracking`).
     """
+    if not 0.0 < tracking_speed <= 1.0:
+        raise ValueError(f"tracking_speed must be in (0, 1], got {tracking_speed}")
     obs = np.asarray(observation, dtype=np.float64)
     clock = FakeClock()
-    puppet = SimulatedPepper(clock=clock)  # at the rest pose, as after go_home
+    # At the rest pose, as after go_home.
+    puppet = SimulatedPepper(clock=clock, max_speed=kin.SPEED * float(tracking_speed))
     puppet.connect()
     cfg = config or LoopConfig(steps=max(1, len(obs)), step_period=step_period)
     pose = ReplayPoseInput(obs, step_period)

@@ -487,6 +487,7 @@ def _run_screen(db: Database, job_id: int, params: dict[str, Any]) -> dict[str, 
             params.get("condition"),
             actor=str(job_queue.owner_of(params) or "bc"),
             job_id=job_id,
+            tracking_speed=float(params.get("tracking_speed", 1.0)),
         )
         status, result, error = "done", {"screening_id": profile["screening_id"]}, None
     except Exception as e:  # noqa: BLE001 - any failure is recorded on the job row

@@ -139,6 +139,7 @@ def simulated_values(
     task_name: str,
     rbfs: Sequence[str],
     settings: AnalysisSettings,
+    tracking_speed: float = 1.0,
 ) -> dict[str, dict[str, float | None]]:
     """Per RBF, per participant: the mean over their streams of the policy's screened value,
     replayed by the live loop exactly as screening does but not stored."""
@@ -147,7 +148,7 @@ def simulated_values(
     acc: dict[str, dict[str, list[float | None]]] = {r: {} for r in rbfs}
     for e in streams:
         obs = cast(np.ndarray, e.arrays["observation"])  # human_streams kept only these
-        run = replay_policy(policy, obs, e.info.step_period).arrays()
+        run = replay_policy(policy, obs, e.info.step_period, tracking_speed=tracking_speed).arrays()
         for rid, v in _rbf_values(task_name, run, rbfs, settings).items():
             acc[rid].setdefault(e.label, []).append(v)
     return {r: _per_person(v) for r, v in acc.items()}
@@ -191,6 +192,7 @@ def calibrate_time_scale(
     ref: dict[str, float | None],
     who: Sequence[str],
     settings: AnalysisSettings,
+    tracking_speed: float = 1.0,
 ) -> dict[str, Any]:
     """Bisection on s in [SCALE_MIN, 1] for a zero calibration gap in RBF-2 (the gap grows with
     s: a slower playback makes a slower reach); the s with the smallest |gap| tried.
@@ -205,7 +207,9 @@ def calibrate_time_scale(
 
     def gap(s: float) -> tuple[float | None, int]:
         p = policy if s == 1.0 else _with_run_time(policy, s, period)
-        vals = simulated_values(p, mine, task_name, [TIME_SCALED_RBF], settings)[TIME_SCALED_RBF]
+        vals = simulated_values(p, mine, task_name, [TIME_SCALED_RBF], settings, tracking_speed)[
+            TIME_SCALED_RBF
+        ]
         if s == 1.0:
             unrefined.update(vals)
         n = sum(1 for w in who if vals.get(w) is not None and ref.get(w) is not None)
@@ -227,6 +231,17 @@ def calibrate_time_scale(
             "gap_test": test,
             "not_refined": f"no reliable {TIME_SCALED_RBF} gap on the calibration half "
             f"({test['text']}): the reach is left at its own speed",
+        }
+
+    if g1 < 0:
+        return {
+            "reach_time_scale": 1.0,
+            "calibration_gap": g1,
+            "tried": [{"scale": 1.0, "gap": g1, "defined": n1}],
+            "gap_test": test,
+            "not_refined": f"the policy's reach is already slower than the target "
+            f"({TIME_SCALED_RBF} gap {g1:+.3f} on the calibration half, {test['text']}), and "
+            "time-scaling can only slow a reach",
         }
 
     def too_slow(g: float | None, n: int) -> bool:
@@ -426,12 +441,15 @@ def refine(
     actor: str = "cli",
     settings: AnalysisSettings | None = None,
     condition: str | None = None,
+    tracking_speed: float = 1.0,
 ) -> dict[str, Any]:
     """Refine model ``model_id`` toward the recorded robot of ``study_id``'s human streams
     (``condition``'s episodes; screening's default) by ``method``; store the refined model and
     a screening of parent and refined model; return the comparison (gaps before/after, e_imit
-    before/after, seconds)."""
+    before/after, seconds). ``tracking_speed``: the simulated arm's, for the calibration and
+    the screenings (screening.screen); it is part of the card."""
     settings = settings or AnalysisSettings()
+    tracking_speed = screening.check_tracking_speed(tracking_speed)
     study, cond, streams, policy, chosen = check_request(
         db, model_id, study_id, method, rbfs, settings, condition
     )
@@ -452,6 +470,7 @@ def refine(
     base_card: dict[str, Any] = {
         "method": method,
         "parent_model_id": model_id,
+        "tracking_speed": tracking_speed,
         "target": {
             "study_id": study["id"],
             "study_name": study["name"],
@@ -464,7 +483,7 @@ def refine(
     }
     if method == "time_scale":
         cal = calibrate_time_scale(
-            policy, streams, task_name, ref[TIME_SCALED_RBF], calib, settings
+            policy, streams, task_name, ref[TIME_SCALED_RBF], calib, settings, tracking_speed
         )
         seconds = time.perf_counter() - t0
         refined = _with_run_time(policy, cal["reach_time_scale"], get_task(task_name).step_period)
@@ -505,8 +524,9 @@ def refine(
         {**e_after, "test": cond}, actor,
     )  # fmt: skip
     profile = screening.screen(
-        db, [model_id, new_id], study_id, cond, actor=actor, settings=settings
-    )
+        db, [model_id, new_id], study_id, cond, actor=actor, settings=settings,
+        tracking_speed=tracking_speed,
+    )  # fmt: skip
     return _report(profile, model_id, new_id, card, e_before, e_after, seconds, calib, held)
 
 

@@ -93,6 +93,14 @@ def reproduce(
             ev["imitation_error"] = bc_results
         screening_results = _screening(db, ids, bc_results, settings, log)
         refinement_results = _refinement(db, ids, bc_results, settings, log)
+        # The same refinement in the arm the recorded BC runs were tracked at (as fitted by
+        # the screening validation): does a policy refinement reach the recorded gap?
+        fitted = ((screening_results or {}).get("calibrated") or {}).get("tracking") or {}
+        refinement_calibrated = (
+            _refinement(db, ids, bc_results, settings, log, fitted["tracking_speed"])
+            if fitted.get("tracking_speed") not in (None, 1.0)
+            else None
+        )
         results: dict[str, Any] = {
             "generated": datetime.now(UTC).isoformat(),
             "code_version": code_version(),
@@ -166,6 +174,7 @@ def reproduce(
             "bc": bc_results,
             "screening": screening_results,
             "refinement": refinement_results,
+            "refinement_calibrated_tracking": refinement_calibrated,
             "kinematics": _kinematics(data),
             "seconds": None,
         }
@@ -209,6 +218,13 @@ def _screening(
     out["seconds"] = round(time.perf_counter() - t0, 2)
     same = [rid for rid, v in out["rbf"].items() if v["same_conclusion"]]
     log(f"screening: predicted test reaches the recorded conclusion for {same or 'no RBF'}")
+    cal = out.get("calibrated")
+    if cal:
+        same = [rid for rid, v in cal["rbf"].items() if v["same_conclusion"]]
+        log(
+            f"screening in the arm fitted to the recorded runs (tracking "
+            f"{cal['tracking']['tracking_speed']}): the same for {same or 'no RBF'}"
+        )
     return out
 
 
@@ -218,10 +234,11 @@ def _refinement(
     bc_results: dict[str, Any] | None,
     settings: AnalysisSettings,
     log: Callable[[str], None],
+    tracking_speed: float = 1.0,
 ) -> dict[str, Any] | None:
     """Issue #16 item 3: guided BC (the first seed) refined toward the Wizard-of-Oz robot's
     RBF-2 by each method, screened before and after on the evaluation study's streams (None
-    without BC models)."""
+    without BC models), in a simulated arm tracking at ``tracking_speed``."""
     model_ids = (bc_results or {}).get("model_ids")
     if not model_ids:
         return None
@@ -244,7 +261,7 @@ def _refinement(
         try:
             r = refine(
                 db, min(guided), ids["evaluation"], method, [TIME_SCALED_RBF], "reproduce",
-                settings,
+                settings, tracking_speed=tracking_speed,
             )  # fmt: skip
         except Invalid as e:  # e.g. a model trained too briefly to reach: RBF-2 undefined
             out[method] = {"error": str(e)}
@@ -262,8 +279,8 @@ def _refinement(
         }
         out[method] = r
         log(
-            f"refinement {method}: {TIME_SCALED_RBF} gap {before} -> {after}, e_imit {e0} -> "
-            f"{e1} rad, {r['train_seconds']} s"
+            f"refinement {method} (tracking {tracking_speed}): {TIME_SCALED_RBF} gap {before} "
+            f"-> {after}, e_imit {e0} -> {e1} rad, {r['train_seconds']} s"
         )
     return out
 

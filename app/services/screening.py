@@ -162,14 +162,30 @@ def check_models(db: Database, model_ids: Sequence[int], task_name: str) -> list
 
 
 def replay_all(
-    policies: Sequence[Any], model_ids: Sequence[int], streams: Sequence[LoadedEpisode]
+    policies: Sequence[Any],
+    model_ids: Sequence[int],
+    streams: Sequence[LoadedEpisode],
+    tracking_speed: float = 1.0,
 ) -> list[Screened]:
     out = []
     for mid, policy in zip(model_ids, policies, strict=True):
         for e in streams:
             obs = cast(np.ndarray, e.arrays["observation"])  # human_streams kept only these
-            out.append(Screened(mid, e, replay_policy(policy, obs, e.info.step_period, mid)))
+            run = replay_policy(policy, obs, e.info.step_period, mid, tracking_speed=tracking_speed)
+            out.append(Screened(mid, e, run))
     return out
+
+
+def check_tracking_speed(value: float) -> float:
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        raise Invalid(f"tracking_speed must be a number in (0, 1], got {value!r}") from None
+    if not (math.isfinite(f) and 0.0 < f <= 1.0):
+        raise Invalid(
+            f"tracking_speed must be in (0, 1] (a fraction of the joint speed limits), got {value}"
+        )
+    return f
 
 
 def screen(
@@ -180,20 +196,26 @@ def screen(
     actor: str = "cli",
     settings: AnalysisSettings | None = None,
     job_id: int | None = None,
+    tracking_speed: float = 1.0,
 ) -> dict[str, Any]:
     """Screen ``model_ids`` against ``study_id``'s human streams; store; return the profile.
 
+    ``tracking_speed``: the simulated arm follows its commands at this fraction of its joint
+    speed limits (1, the default, is the controller's robot; :func:`calibrate_tracking` fits
+    the fraction at which the recorded BC runs of a published study were tracked).
     Every check runs before anything is written: a bad request stores nothing.
     """
     settings = settings or AnalysisSettings()
     model_ids = [int(m) for m in model_ids]
+    tracking_speed = check_tracking_speed(tracking_speed)
     study, cond, streams = human_streams(db, study_id, condition, settings)
     policies = check_models(db, model_ids, study["task"])
-    runs = replay_all(policies, model_ids, streams)
-    screening_id, episodes = _store(db, study, cond, model_ids, runs, actor, job_id)
+    runs = replay_all(policies, model_ids, streams, tracking_speed)
+    screening_id, episodes = _store(db, study, cond, model_ids, runs, actor, job_id, tracking_speed)
     profile = build_profile(
         db, study, cond, model_ids, policies, streams, episodes, settings, screening_id
     )
+    profile["tracking_speed"] = tracking_speed
     with db.write() as s:
         st = cast(Study, s.get(Study, screening_id))  # just stored
         st.config = {**st.config, "screening": {**st.config["screening"], "profile": profile}}
@@ -208,6 +230,7 @@ def _store(
     runs: Sequence[Screened],
     actor: str,
     job_id: int | None,
+    tracking_speed: float = 1.0,
 ) -> tuple[int, dict[tuple[int, int], int]]:
     """The screening study with one session per participant, one section per model and one
     trial per stream; the episode id per (model, stream episode)."""
@@ -221,6 +244,7 @@ def _store(
         "condition": condition,
         "model_ids": list(model_ids),
         "job_id": job_id,
+        "tracking_speed": tracking_speed,
         "created_by": actor,
         "note": "simulated runs: each recorded human stream replayed through each policy in "
         "the simulated Pepper by the live control loop; not a participant's data",
@@ -453,13 +477,20 @@ def start_job(
     owner: str | None,
     actor: str = "web",
     spawn: job_queue.Spawn | None = None,
+    tracking_speed: float = 1.0,
 ) -> dict[str, Any]:
     """Queue a screening job once every check passed (a bad request queues nothing) and start
     it if a training slot is free; the job's state."""
     model_ids = [int(m) for m in model_ids]
+    tracking_speed = check_tracking_speed(tracking_speed)
     study, cond, _ = human_streams(db, study_id, condition)
     check_models(db, model_ids, study["task"])
-    params = {"study_id": study_id, "model_ids": model_ids, "condition": cond}
+    params = {
+        "study_id": study_id,
+        "model_ids": model_ids,
+        "condition": cond,
+        "tracking_speed": tracking_speed,
+    }
     job_id = job_queue.enqueue(
         db, bc_jobs.SCREEN_JOB, params, owner=owner, max_per_user=queue.max_per_user, actor=actor
     )
@@ -565,6 +596,11 @@ def validate_published(
     Several seeds of one dataset are averaged per participant (as ``reproduce``'s e_imit is).
     The floor replays each recorded BC run's own human stream through a model of its dataset
     and gives the joint RMSE to the robot recorded in that run.
+
+    Twice: with the controller's own simulated arm (tracking at full speed), and in
+    ``calibrated`` with the tracking speed that :func:`calibrate_tracking` fits to the
+    recorded BC runs' joints, so that what the simulator gets wrong about the recorded robot
+    can be told apart from what the policy gets wrong.
     """
     settings = settings or AnalysisSettings()
     with db.read() as s:
@@ -578,13 +614,54 @@ def validate_published(
     used = [m for ids in by_dataset.values() for m in ids]
     if not used:
         raise Invalid("validation needs natural or guided BC models")
-    profile = screen(db, used, evaluation_study_id, actor=actor, settings=settings)
     study = load_study(db, evaluation_study_id, settings)
-    task, params = _task_params(study.study["task"], settings)
     recorded_runs: dict[str, dict[str, LoadedEpisode]] = defaultdict(dict)
     for e in study.episodes:
         if e.info.condition in RECORDED_BC.values():
             recorded_runs[e.info.condition][e.label] = e
+    profile, out_rbf = _predicted_vs_recorded(
+        db, evaluation_study_id, study, by_dataset, recorded_runs, settings, actor, 1.0
+    )
+    tracking = calibrate_tracking(db, by_dataset, recorded_runs)
+    cal_profile, cal_rbf = _predicted_vs_recorded(
+        db, evaluation_study_id, study, by_dataset, recorded_runs, settings, actor,
+        tracking["tracking_speed"],
+    )  # fmt: skip
+    return _clean_dict(
+        {
+            "screening_id": profile["screening_id"],
+            "model_ids": used,
+            "n_participants": len(profile["participants"]),
+            "rbf": out_rbf,
+            "floor_joint_rmse": _floor(db, by_dataset, recorded_runs),
+            "e_imit": profile["e_imit"],
+            "note": profile["note"],
+            "calibrated": {
+                "screening_id": cal_profile["screening_id"],
+                "tracking": tracking,
+                "rbf": cal_rbf,
+            },
+        }
+    )
+
+
+def _predicted_vs_recorded(
+    db: Database,
+    study_id: int,
+    study: Any,
+    by_dataset: dict[str, list[int]],
+    recorded_runs: dict[str, dict[str, LoadedEpisode]],
+    settings: AnalysisSettings,
+    actor: str,
+    tracking_speed: float,
+) -> tuple[dict[str, Any], dict[str, Any]]:
+    """One screening of the models at ``tracking_speed`` and, per RBF, its agreement with the
+    recorded BC runs and both paired tests against the Wizard-of-Oz robot."""
+    used = [m for ids in by_dataset.values() for m in ids]
+    profile = screen(
+        db, used, study_id, actor=actor, settings=settings, tracking_speed=tracking_speed
+    )
+    task, params = _task_params(study.study["task"], settings)
     out_rbf: dict[str, Any] = {}
     for f in task.rbfs:
         prof = profile["rbf"][f.id]
@@ -642,17 +719,91 @@ def validate_published(
             "recorded_test": {c: p["recorded_test"] for c, p in per_policy.items()},
             "by_policy": per_policy,
         }
-    return _clean_dict(
-        {
-            "screening_id": profile["screening_id"],
-            "model_ids": used,
-            "n_participants": len(profile["participants"]),
-            "rbf": out_rbf,
-            "floor_joint_rmse": _floor(db, by_dataset, recorded_runs),
-            "e_imit": profile["e_imit"],
-            "note": profile["note"],
-        }
+    return profile, out_rbf
+
+
+# The tracking speeds tried, as fractions of the joint speed limits: a coarse grid over the
+# whole range, then the neighbours of its best point at half the spacing.
+TRACKING_GRID = tuple(round(0.1 * k, 2) for k in range(1, 11))
+TRACKING_REFINE = 0.05
+
+
+def _run_rmse(policy: Any, model_id: int, e: LoadedEpisode, tracking_speed: float) -> float | None:
+    obs, joints = e.arrays.get("observation"), e.arrays.get("joints")
+    if obs is None or joints is None:
+        return None
+    sim = replay_policy(
+        policy, obs, e.info.step_period, model_id, tracking_speed=tracking_speed
+    ).arrays()["joints"]
+    if sim is None:
+        return None
+    n = min(len(sim), len(joints))
+    return float(np.sqrt(np.mean((sim[:n] - joints[:n]) ** 2)))
+
+
+def calibrate_tracking(
+    db: Database,
+    by_dataset: dict[str, list[int]],
+    recorded_runs: dict[str, dict[str, LoadedEpisode]],
+    grid: Sequence[float] = TRACKING_GRID,
+) -> dict[str, Any]:
+    """The speed at which the recorded robot followed its policy, fitted on the joints alone.
+
+    Each recorded BC run's own human stream is replayed through a model of its dataset with the
+    simulated arm tracking at a fraction f of its joint speed limits; f is the one that
+    minimises the joint RMSE to the recorded robot over the calibration half of the
+    participants (alternate participants, as refinement splits them), and the other half
+    checks it. Joints, not RBFs, are fitted, so no RBF the validation then compares is tuned.
+    What f absorbs is everything that made the recorded arm slower than ours at full speed:
+    the authors' speed setting, the robot's tracking, a true sampling period other than the
+    nominal one (DATA-FORMAT.md §2) and any difference between their model and ours.
+    """
+    who = _order({w for runs in recorded_runs.values() for w in runs})
+    calibration, held_out = who[0::2], who[1::2]
+    policies = {ds: bc_jobs.load_model(db, ids[0]) for ds, ids in by_dataset.items()}
+    cache: dict[float, dict[str, float | None]] = {}
+
+    def rmse(f: float) -> dict[str, float | None]:
+        if f not in cache:
+            part: dict[str, list[float]] = {"calibration": [], "held_out": []}
+            for ds, ids in by_dataset.items():
+                for w, e in recorded_runs[RECORDED_BC[ds]].items():
+                    r = _run_rmse(policies[ds], ids[0], e, f)
+                    if r is not None:
+                        part["calibration" if w in calibration else "held_out"].append(r)
+            cache[f] = {k: float(np.mean(v)) if v else None for k, v in part.items()}
+        return cache[f]
+
+    def fit_of(f: float) -> float:
+        v = rmse(f)["calibration"]
+        return math.inf if v is None else v
+
+    best = min(grid, key=fit_of)
+    for f in (best - TRACKING_REFINE, best + TRACKING_REFINE):
+        f = round(f, 3)
+        if 0.0 < f <= 1.0:
+            rmse(f)
+    best = min(cache, key=fit_of)
+    full = rmse(1.0)
+    fitted = rmse(best)
+    tried = [{"tracking_speed": f, **cache[f]} for f in sorted(cache)]
+    improves = (
+        fitted["held_out"] is not None
+        and full["held_out"] is not None
+        and fitted["held_out"] < full["held_out"]
     )
+    return {
+        "tracking_speed": best,
+        "calibration_participants": calibration,
+        "held_out_participants": held_out,
+        "rmse_full_speed": full,
+        "rmse_fitted": fitted,
+        "improves_held_out": improves,
+        "tried": tried,
+        "unit": "rad",
+        "note": "fitted on the joint RMSE of the calibration half only; the held-out half "
+        "checks it",
+    }
 
 
 def _floor(

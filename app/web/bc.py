@@ -299,6 +299,13 @@ class ScreenRequest(BaseModel):
         max_length=40,
         description="whose streams: default wizard_of_oz (evaluation) or natural (HBF study)",
     )
+    tracking_speed: float = Field(
+        1.0,
+        gt=0,
+        le=1,
+        description="the simulated arm follows its commands at this fraction of its joint "
+        "speed limits (1: the controller's robot)",
+    )
 
 
 class ScreeningModelValue(BaseModel):
@@ -336,6 +343,9 @@ class ScreeningOut(BaseModel):
     e_imit: dict[str, dict[str, Any]]
     episodes: dict[str, int] = Field(description="'model:stream episode' -> simulated episode")
     settings: dict[str, Any]
+    tracking_speed: float = Field(
+        1.0, description="fraction of the joint speed limits the simulated arm tracked at"
+    )
     note: str
 
 
@@ -368,6 +378,7 @@ def start_screening(
         body.condition,
         owner=user.username,
         actor=user.username,
+        tracking_speed=body.tracking_speed,
     )
 
 
@@ -376,19 +387,25 @@ async def screen_form(request: Request, db: DbDep, user: UserDep) -> Response:
     form = await request.form()
     raw_models = [str(v) for v in form.getlist("model_ids")]
     raw_study = str(form.get("study_id") or "")
-    values = {"model_ids": raw_models, "study_id": raw_study}
+    raw_tracking = str(form.get("tracking_speed") or "1").strip()
+    values = {"model_ids": raw_models, "study_id": raw_study, "tracking_speed": raw_tracking}
     errors: dict[str, str] = {}
     model_ids = [int(v) for v in raw_models if v.isdigit()]
     if not model_ids:
         errors["model_ids"] = "Tick at least one model to screen."
     if not raw_study.isdigit():
         errors["study_id"] = "Choose the study whose human streams are replayed."
+    tracking = 1.0
+    try:
+        tracking = screening.check_tracking_speed(raw_tracking)
+    except Invalid as e:
+        errors["tracking_speed"] = str(e)
     if not errors:
         try:
             await run_in_threadpool(_check_screen, db, user, model_ids, int(raw_study))
             job = await run_in_threadpool(
                 screening.start_job, db, model_ids, int(raw_study), _queue(request), None,
-                owner=user.username, actor=user.username,
+                owner=user.username, actor=user.username, tracking_speed=tracking,
             )  # fmt: skip
         except (Invalid, NotFound) as e:  # a refusal of access stays a refusal (403 page)
             field = "model_ids" if "model" in str(e).split(":")[0] else "study_id"
