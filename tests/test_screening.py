@@ -525,6 +525,8 @@ def test_screen_from_the_bc_page_and_read_the_profile(stack, page, planted):
     expect(page.locator("#error-model_ids")).to_contain_text("Tick at least one model")
     _shot(page, "bc-form-error")
     form.locator(f'input[name="model_ids"][value="{model_id}"]').check()
+    # An arm that tracks at half its speed limits, as a lab whose robot is slower would ask.
+    form.locator('input[name="tracking_speed"]').fill("0.5")
     form.get_by_role("button", name="Screen (background job)").click()
     row = page.locator("#jobs tr", has=page.locator("small", has_text="screen")).first
     expect(row).to_contain_text(f"models {model_id} on study {EVALUATION}")
@@ -536,6 +538,7 @@ def test_screen_from_the_bc_page_and_read_the_profile(stack, page, planted):
     expect(page.locator("h1")).to_have_text("Policy profile")
     expect(page.locator("#screening-summary")).to_contain_text("16 recorded wizard of oz")
     expect(page.locator("#screening-caveat")).to_contain_text("reacted to the robot they met")
+    expect(page.locator("#screening-tracking")).to_have_text("0.5")
     rows = page.locator("#profile-table tbody tr")
     expect(rows).to_have_count(len(FISTBUMP.rbfs))
     expect(page.locator("#profile-table thead")).to_contain_text(f"#{model_id} planted linear map")
