@@ -58,10 +58,8 @@ from app.controller.pose import PoseSample, ReplayPoseSource
 from app.controller.robot import Clock, FakeClock, Robot
 from app.domain.robots import pepper as kin
 from app.domain.tasks import FISTBUMP
+from app.domain.timing import timing_summary
 
-STAGES = ("capture", "pose", "policy", "send", "total")
-# Recorded per step beside the stages; ``age`` only when the input says when its frame was taken.
-DERIVED = ("frame_to_command", "age")
 HUMAN_HAND_OFFSET = np.array([0.75, 0.0, 0.9])  # DATA-FORMAT.md §3
 
 
@@ -529,16 +527,6 @@ class EpisodeResult:
 
     def timing_summary(self) -> dict[str, dict[str, float]]:
         return timing_summary(self.timings)
-
-
-def timing_summary(timings: list[dict[str, float]]) -> dict[str, dict[str, float]]:
-    out: dict[str, dict[str, float]] = {}
-    for key in (*STAGES, "late", *DERIVED):
-        v = np.array([t[key] for t in timings if key in t], dtype=np.float64)
-        if len(v):
-            out[key] = {"p50": float(np.percentile(v, 50)), "p99": float(np.percentile(v, 99)),
-                        "max": float(v.max())}  # fmt: skip
-    return out
 
 
 StepSink = Callable[[dict[str, Any]], None]

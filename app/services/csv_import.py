@@ -29,6 +29,7 @@ from typing import Any
 from sqlalchemy import insert, select
 
 from app.domain.study import episode_hash
+from app.domain.timing import STEP_TIMINGS
 from app.services import export_schema as xs
 from app.services.exporter import COLUMN_NAMES
 from app.storage import audit
@@ -313,5 +314,13 @@ def _steps(zf: zipfile.ZipFile) -> dict[int, dict[str, Any]]:
             arrays[field] = None if absent else values
             for row, v in zip(rows, values, strict=True):
                 row[field] = None if absent else v
+        # The control loop's timings (exports made before they were written have no columns).
+        for row, r in zip(rows, rs, strict=True):
+            timing = {
+                k: v
+                for k in STEP_TIMINGS
+                if (v := _float(r.get(xs.timing_column(k)) or "")) is not None
+            }
+            row["timings"] = timing or None
         out[eid] = {**arrays, "_rows": rows}
     return out

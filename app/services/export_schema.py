@@ -13,6 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from app.domain import timing
 from app.domain.robots import pepper
 
 
@@ -134,7 +135,21 @@ def _step_columns() -> tuple[Col, ...]:
                 unit="rad",
             )
         )
+    for key in timing.STEP_TIMINGS:
+        cols.append(
+            Col(
+                timing_column(key),
+                "number",
+                f"control loop: {timing.DESCRIPTIONS[key]} (empty: not recorded at this step)",
+                unit="ms",
+            )
+        )
     return tuple(cols)
+
+
+def timing_column(key: str) -> str:
+    """The steps.csv column of a control-loop timing (app.domain.timing)."""
+    return f"timing_{key}_ms"
 
 
 TABLES: tuple[Table, ...] = (

@@ -27,10 +27,11 @@ from sqlalchemy.orm import Session
 from app.domain import published as fmt
 from app.domain.robots import pepper
 from app.domain.tasks.base import Arrays, FeatureDef
+from app.domain.timing import STEP_TIMINGS
 from app.services import export_schema as xs
 from app.services import outcomes
 from app.services.errors import Invalid, NotFound
-from app.storage import audit
+from app.storage import audit, repo
 from app.storage.db import Database
 from app.storage.models import (
     Demographics,
@@ -447,6 +448,7 @@ def _csv(db: Database, study: dict[str, Any], opts: ExportOptions) -> Iterator[b
             ]
             t = cast(np.ndarray, arrays["t"])  # every step has its index
             n = len(t)
+            timings = repo.load_step_timings(s, [info.id])[info.id]
             for i in range(n):
                 cells = [*meta, int(t[i])]
                 ts = arrays["timestamp"]
@@ -455,6 +457,13 @@ def _csv(db: Database, study: dict[str, Any], opts: ExportOptions) -> Iterator[b
                     cells += _cells(arrays[f], i, len(COLUMN_NAMES[f]))
                 for f in OPTIONAL_JOINT_ARRAYS:
                     cells += _cells(arrays[f], i, 6)
+                row_timing = timings[i] if i < len(timings) else None
+                cells += [
+                    ""
+                    if not row_timing or row_timing.get(k) is None
+                    else repr(float(row_timing[k]))
+                    for k in STEP_TIMINGS
+                ]
                 emit(cells)
             feature_rows += _feature_rows(info, arrays, features, params, settings_json)
             yield z.sink.take()

@@ -195,6 +195,23 @@ def load_step_arrays(
     return out
 
 
+def load_step_timings(
+    s: Session, episode_ids: Sequence[int]
+) -> dict[int, list[dict[str, float] | None]]:
+    """Per episode, each step's control-loop timings in step order (app.domain.timing; ms),
+    None for a step recorded without them (an import, a screening)."""
+    out: dict[int, list[dict[str, float] | None]] = {eid: [] for eid in episode_ids}
+    q = (
+        select(Step.episode_id, type_coerce(Step.timings, String))
+        .where(Step.episode_id.in_(list(episode_ids)))
+        .order_by(Step.episode_id, Step.t)
+    )
+    for eid, raw in s.execute(q):
+        value = json.loads(raw) if isinstance(raw, str) else raw
+        out[eid].append(value or None)
+    return out
+
+
 def iter_study_episodes(
     s: Session, study_id: int, batch: int = 50
 ) -> Iterator[tuple[EpisodeInfo, dict[str, np.ndarray | None]]]:

@@ -13,6 +13,7 @@ from fastapi.responses import JSONResponse, Response, StreamingResponse
 from pydantic import BaseModel, Field
 from sqlalchemy.orm import Session
 
+from app.domain.timing import timing_summary
 from app.services import access, exporter
 from app.services.episode_status import episode_status
 from app.services.exporter import neutralise
@@ -77,6 +78,14 @@ class EpisodeDetail(EpisodeOut):
     t: list[int]
     timestamp: list[float] | None
     status: EpisodeStatusOut
+    timings: list[dict[str, float] | None] = Field(
+        description="per step, the control loop's timings in ms (app.domain.timing: capture, "
+        "pose, policy, send, total, late, frame_to_command, age); null for a step recorded "
+        "without them (imported, simulated)"
+    )
+    timing_summary: dict[str, dict[str, float]] = Field(
+        description="per timing: steps with it (n), p50, p99 and max in ms"
+    )
 
 
 LikertValue = Annotated[
@@ -172,6 +181,7 @@ def episode(episode_id: int, s: ReadSessionDep, user: UserDep) -> EpisodeDetail:
         raise HTTPException(404, f"episode {episode_id} not found")
     arrays = repo.episode_arrays(s, episode_id)
     t, timestamp = arrays["t"], arrays["timestamp"]
+    timings = repo.load_step_timings(s, [episode_id])[episode_id]
     return EpisodeDetail.model_validate(
         {
             **info.to_dict(),
@@ -179,6 +189,8 @@ def episode(episode_id: int, s: ReadSessionDep, user: UserDep) -> EpisodeDetail:
             "t": [] if t is None else t.tolist(),
             "timestamp": None if timestamp is None else timestamp.tolist(),
             "status": episode_status(s, episode_id, info.session_id),
+            "timings": timings,
+            "timing_summary": timing_summary(timings),
         }
     )
 

@@ -12,6 +12,8 @@ from markupsafe import Markup
 
 from app.config import ROOT
 from app.domain.tasks import get_task
+from app.domain.timing import DESCRIPTIONS as TIMING_DESCRIPTIONS
+from app.domain.timing import timing_summary
 from app.services import access
 from app.services.analyses import episode_segmentation
 from app.services.outcomes import outcomes_summary
@@ -256,6 +258,22 @@ def episode_page(
         )
     from app.services.episode_status import episode_status
 
+    timings = repo.load_step_timings(s, [episode_id])[episode_id]
+    timing_chart = None
+    if any(timings):
+        series = [
+            (key, [None if not row else row.get(key) for row in timings])
+            for key in ("total", "pose", "late", "frame_to_command", "age")
+        ]
+        timing_chart = Markup(
+            line_chart(
+                [(k, v) for k, v in series if any(x is not None for x in v)],
+                [float(i) for i in range(len(timings))],
+                "Control loop per step",
+                "step",
+                "ms",
+            )
+        )
     return templates.TemplateResponse(
         request,
         "episode.html",
@@ -264,5 +282,9 @@ def episode_page(
             "charts": [Markup(c) for c in charts],
             "seg": seg,
             "status": episode_status(s, episode_id, info.session_id),
+            "timing": timing_summary(timings),
+            "timing_steps": sum(1 for row in timings if row),
+            "timing_chart": timing_chart,
+            "timing_desc": TIMING_DESCRIPTIONS,
         },
     )
