@@ -194,7 +194,9 @@ def test_reproduce_fills_bc(published_dir, tmp_path):
         vals = np.array(list(bc[d]["per_participant"].values()))
         assert bc[d]["e_imit_mean"] == pytest.approx(vals.mean())
     assert set(bc["test"]) == {"t", "df", "p", "d_z", "n"} and bc["test"]["df"] == 15
-    assert "Behavioural cloning" in (out / "report.html").read_text()
+    report = (out / "report.html").read_text()
+    assert "Behavioural cloning" in report
+    assert 'id="report-screening"' in report and 'id="report-refinement"' in report
 
 
 @pytest.mark.slow

@@ -365,6 +365,8 @@ def test_bad_input_is_refused_and_nothing_is_stored(db, parent, tmp_path, capsys
         (("999999", "--method", "time_scale", "--against", ev), "model 999999 not found"),
         ((m, "--method", "time_scale", "--against", "x"), "are ids"),
         ((m, "--method", "time_scale", "--against", ev, "--influential-from", ev), "not an RBF"),
+        ((m, "--method", "time_scale", "--against", ev, "--tracking-speed", "0"), "in (0, 1]"),
+        ((m, "--method", "weighting", "--against", ev, "--tracking-speed", "x"), "a fraction"),
     ]
     for argv, message in cases:
         rc = cli.main(["refine", *argv])

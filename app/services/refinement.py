@@ -294,8 +294,9 @@ def gap_test(
                 "text": f"every difference {d[0]:.3g}, n = {len(pairs)}"}  # fmt: skip
     res = stats.ttest_rel(a, b)
     t, p = float(res.statistic), float(res.pvalue)
+    p_text = "p < .001" if p < 0.001 else f"p = {p:.3f}"
     return {"n": len(pairs), "t": t, "p": p, "reliable": bool(p < alpha),
-            "text": f"paired t = {t:.2f}, p = {p:.3f}, n = {len(pairs)}"}  # fmt: skip
+            "text": f"paired t = {t:.2f}, {p_text}, n = {len(pairs)}"}  # fmt: skip
 
 
 def demonstration_weights(

@@ -192,6 +192,11 @@ def reproduce(
                 flags,
                 bc_results,
                 results["kinematics"],
+                screening=screening_results,
+                refinement={
+                    "controller's arm": refinement_results,
+                    "arm fitted to the recorded runs": refinement_calibrated,
+                },
             )
         log(f"wrote {out_dir / 'results.json'}" + (" and report.html" if report else ""))
         return results

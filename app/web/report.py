@@ -22,6 +22,8 @@ def write_report(
     flags: Sequence[str],
     bc: dict[str, Any] | None,
     kinematics: dict[str, Any],
+    screening: dict[str, Any] | None = None,
+    refinement: dict[str, dict[str, Any] | None] | None = None,
 ) -> None:
     from app.domain.tasks.fistbump import FISTBUMP
     from app.web.pages import templates
@@ -42,6 +44,8 @@ def write_report(
         policies=("wizard_of_oz", "natural_bc", "guided_bc"),
         sensitivity={"flags": list(flags), "rbf": ev_clean["rbf"], "all": ev["rbf"]},
         bc=bc,
+        screening=screening,
+        refinement={k: v for k, v in (refinement or {}).items() if v},
         kinematics=kinematics,
         step_period=FISTBUMP.step_period,
         query="",
