@@ -249,6 +249,38 @@ def _tracking_speed(value: str) -> float:
         raise UsageError(f"--tracking-speed is a fraction in (0, 1], not {value!r}") from None
 
 
+def cmd_fit_tracking(args: argparse.Namespace) -> int:
+    import json
+
+    from app.services.screening import fit_tracking_to_commands
+
+    try:
+        study_id = int(args.study)
+    except ValueError:
+        raise UsageError("--study is an id (a number)") from None
+    out = fit_tracking_to_commands(_db(), study_id)
+    print(
+        f"study {study_id}: {out['episodes']} episode(s) with recorded commands; participants "
+        f"{len(out['calibration_participants'])} calibration, "
+        f"{len(out['held_out_participants'])} held out"
+    )
+    print(f"{'tracking speed':>14} {'RMSE calibration':>17} {'RMSE held out':>14}  (rad)")
+    for row in out["tried"]:
+        mark = "  <- fitted" if row["tracking_speed"] == out["tracking_speed"] else ""
+        print(
+            f"{row['tracking_speed']:>14g} {_fmt(row['calibration']):>17} "
+            f"{_fmt(row['held_out']):>14}{mark}"
+        )
+    print(
+        f"fitted tracking speed {out['tracking_speed']:g}"
+        + ("" if out["improves_held_out"] else " (the held-out half does not confirm it)")
+        + f": screen MODEL --against STUDY --tracking-speed {out['tracking_speed']:g}"
+    )
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=2))
+    return 0
+
+
 def cmd_screen(args: argparse.Namespace) -> int:
     import json
 
@@ -644,6 +676,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sp.add_argument("--json", help="also write the profile to this file")
     sp.set_defaults(func=cmd_screen)
+
+    sp = sub.add_parser(
+        "fit-tracking",
+        help="fit the speed at which a study's robot followed its recorded commands (for screen)",
+    )
+    sp.add_argument("--study", required=True, help="a study recorded with this controller")
+    sp.add_argument("--json", help="also write the fit to this file")
+    sp.set_defaults(func=cmd_fit_tracking)
 
     sp = sub.add_parser(
         "refine", help="refine a BC model toward the Wizard-of-Oz robot's screened RBFs"

@@ -77,3 +77,41 @@ def replay_policy(
     finally:
         puppet.disconnect()
     return ScreenedRun(rows, result)
+
+
+def track_commands(
+    commands: np.ndarray,
+    first_joints: np.ndarray,
+    step_period: float = FISTBUMP.step_period,
+    tracking_speed: float = 1.0,
+    timestamps: np.ndarray | None = None,
+) -> np.ndarray:
+    """The joints the simulated arm would have measured for a recorded command sequence.
+
+    As the live loop records a step: the joints are read right after that step's command was
+    sent, so row t shows the arm moved by the commands before it. The arm starts at the
+    recorded first joints; time advances by the recorded timestamps' differences (else one
+    ``step_period`` per step). Fitting ``tracking_speed`` to a real robot's recording this way
+    needs no policy: the commands it was sent are in the recording.
+    """
+    if not 0.0 < tracking_speed <= 1.0:
+        raise ValueError(f"tracking_speed must be in (0, 1], got {tracking_speed}")
+    cmd = np.asarray(commands, dtype=np.float64)
+    clock = FakeClock()
+    arm = SimulatedPepper(
+        clock=clock, initial_joints=first_joints, max_speed=kin.SPEED * float(tracking_speed)
+    )
+    arm.connect()
+    dts = (
+        np.diff(np.asarray(timestamps, dtype=np.float64))
+        if timestamps is not None and len(timestamps) == len(cmd)
+        else np.full(max(len(cmd) - 1, 0), float(step_period))
+    )
+    out = np.empty_like(cmd)
+    for t in range(len(cmd)):
+        if t > 0:
+            clock.advance(max(float(dts[t - 1]), 0.0))
+        arm.send_action(cmd[t], 1.0)
+        out[t] = arm.observe().joints
+    arm.disconnect()
+    return out

@@ -761,49 +761,112 @@ def calibrate_tracking(
     who = _order({w for runs in recorded_runs.values() for w in runs})
     calibration, held_out = who[0::2], who[1::2]
     policies = {ds: bc_jobs.load_model(db, ids[0]) for ds, ids in by_dataset.items()}
-    cache: dict[float, dict[str, float | None]] = {}
 
     def rmse(f: float) -> dict[str, float | None]:
+        part: dict[str, list[float]] = {"calibration": [], "held_out": []}
+        for ds, ids in by_dataset.items():
+            for w, e in recorded_runs[RECORDED_BC[ds]].items():
+                r = _run_rmse(policies[ds], ids[0], e, f)
+                if r is not None:
+                    part["calibration" if w in calibration else "held_out"].append(r)
+        return {k: float(np.mean(v)) if v else None for k, v in part.items()}
+
+    return {
+        **fit_tracking_grid(rmse, grid),
+        "calibration_participants": calibration,
+        "held_out_participants": held_out,
+        "unit": "rad",
+        "note": "fitted on the joint RMSE of the calibration half only; the held-out half "
+        "checks it",
+    }
+
+
+def fit_tracking_grid(rmse: Any, grid: Sequence[float] = TRACKING_GRID) -> dict[str, Any]:
+    """The tracking speed with the smallest calibration RMSE: ``rmse(f)`` gives
+    ``{"calibration": x, "held_out": y}`` for a speed f; the grid, then the best point's
+    neighbours at ``TRACKING_REFINE``. Every speed tried, the fitted and the full speed's
+    RMSE, and whether the fit improves the held-out half."""
+    cache: dict[float, dict[str, float | None]] = {}
+
+    def at(f: float) -> dict[str, float | None]:
         if f not in cache:
-            part: dict[str, list[float]] = {"calibration": [], "held_out": []}
-            for ds, ids in by_dataset.items():
-                for w, e in recorded_runs[RECORDED_BC[ds]].items():
-                    r = _run_rmse(policies[ds], ids[0], e, f)
-                    if r is not None:
-                        part["calibration" if w in calibration else "held_out"].append(r)
-            cache[f] = {k: float(np.mean(v)) if v else None for k, v in part.items()}
+            cache[f] = rmse(f)
         return cache[f]
 
     def fit_of(f: float) -> float:
-        v = rmse(f)["calibration"]
+        v = at(f)["calibration"]
         return math.inf if v is None else v
 
     best = min(grid, key=fit_of)
     for f in (best - TRACKING_REFINE, best + TRACKING_REFINE):
         f = round(f, 3)
         if 0.0 < f <= 1.0:
-            rmse(f)
+            at(f)
     best = min(cache, key=fit_of)
-    full = rmse(1.0)
-    fitted = rmse(best)
-    tried = [{"tracking_speed": f, **cache[f]} for f in sorted(cache)]
-    improves = (
-        fitted["held_out"] is not None
-        and full["held_out"] is not None
-        and fitted["held_out"] < full["held_out"]
-    )
+    full, fitted = at(1.0), at(best)
     return {
         "tracking_speed": best,
-        "calibration_participants": calibration,
-        "held_out_participants": held_out,
         "rmse_full_speed": full,
         "rmse_fitted": fitted,
-        "improves_held_out": improves,
-        "tried": tried,
-        "unit": "rad",
-        "note": "fitted on the joint RMSE of the calibration half only; the held-out half "
-        "checks it",
+        "improves_held_out": fitted["held_out"] is not None
+        and full["held_out"] is not None
+        and fitted["held_out"] < full["held_out"],
+        "tried": [{"tracking_speed": f, **cache[f]} for f in sorted(cache)],
     }
+
+
+def fit_tracking_to_commands(db: Database, study_id: int) -> dict[str, Any]:
+    """The tracking speed of the robot that recorded ``study_id``'s episodes, from the commands
+    each episode recorded and the joints the robot then measured
+    (:func:`app.controller.screening.track_commands`): no policy is replayed, so nothing but the
+    arm is fitted. Every episode recorded by this platform's controller carries both; a
+    published import has no commands. The participants are split in alternate halves as
+    refinement splits them: the calibration half fits, the held-out half checks."""
+    from app.controller.screening import track_commands
+
+    with db.read() as s:
+        if s.get(Study, study_id) is None:
+            raise NotFound(f"study {study_id} not found")
+        infos, _ = repo.list_episodes(s, study_id=study_id)
+        arrays = repo.load_step_arrays(s, [i.id for i in infos], ("command", "joints"))
+    runs = [
+        (i, arrays[i.id])
+        for i in infos
+        if arrays[i.id]["command"] is not None
+        and arrays[i.id]["joints"] is not None
+        and len(arrays[i.id]["joints"]) >= 2
+    ]
+    if not runs:
+        raise Invalid(
+            f"study {study_id} has no episode recorded with its commands (imported data has "
+            "none): record episodes with this platform's controller first"
+        )
+    who = _order({i.participant_code for i, _ in runs})
+    calibration, held_out = who[0::2], who[1::2]
+
+    def rmse(f: float) -> dict[str, float | None]:
+        part: dict[str, list[float]] = {"calibration": [], "held_out": []}
+        for info, a in runs:
+            joints = cast(np.ndarray, a["joints"])
+            sim = track_commands(
+                cast(np.ndarray, a["command"]), joints[0], info.step_period, f, a["timestamp"]
+            )
+            err = float(np.sqrt(np.mean((sim - joints) ** 2)))
+            part["calibration" if info.participant_code in calibration else "held_out"].append(err)
+        return {k: float(np.mean(v)) if v else None for k, v in part.items()}
+
+    return _clean_dict(
+        {
+            "study_id": study_id,
+            **fit_tracking_grid(rmse),
+            "episodes": len(runs),
+            "calibration_participants": calibration,
+            "held_out_participants": held_out,
+            "unit": "rad",
+            "note": "the recorded commands replayed through the simulated arm tracking at each "
+            "speed, against the joints the robot measured; fitted on the calibration half",
+        }
+    )
 
 
 def _floor(
