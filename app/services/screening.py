@@ -797,12 +797,14 @@ def fit_tracking_grid(rmse: Any, grid: Sequence[float] = TRACKING_GRID) -> dict[
         v = at(f)["calibration"]
         return math.inf if v is None else v
 
-    best = min(grid, key=fit_of)
+    # Equal fits (an arm that never needed its full speed fits every speed above what it
+    # used) say only "at least this fast": the fastest of them is taken.
+    best = min(grid, key=lambda f: (fit_of(f), -f))
     for f in (best - TRACKING_REFINE, best + TRACKING_REFINE):
         f = round(f, 3)
         if 0.0 < f <= 1.0:
             at(f)
-    best = min(cache, key=fit_of)
+    best = min(cache, key=lambda f: (fit_of(f), -f))
     full, fitted = at(1.0), at(best)
     return {
         "tracking_speed": best,
