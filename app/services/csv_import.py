@@ -316,11 +316,11 @@ def _steps(zf: zipfile.ZipFile) -> dict[int, dict[str, Any]]:
                 row[field] = None if absent else v
         # The control loop's timings (exports made before they were written have no columns).
         for row, r in zip(rows, rs, strict=True):
-            timing = {
-                k: v
-                for k in STEP_TIMINGS
-                if (v := _float(r.get(xs.timing_column(k)) or "")) is not None
-            }
+            timing: dict[str, float] = {}
+            for k in STEP_TIMINGS:
+                cell = _float(r.get(xs.timing_column(k)) or "")
+                if cell is not None:
+                    timing[k] = cell
             row["timings"] = timing or None
         out[eid] = {**arrays, "_rows": rows}
     return out

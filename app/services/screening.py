@@ -832,11 +832,11 @@ def fit_tracking_to_commands(db: Database, study_id: int) -> dict[str, Any]:
         infos, _ = repo.list_episodes(s, study_id=study_id)
         arrays = repo.load_step_arrays(s, [i.id for i in infos], ("command", "joints"))
     runs = [
-        (i, arrays[i.id])
+        (i, a)
         for i in infos
-        if arrays[i.id]["command"] is not None
-        and arrays[i.id]["joints"] is not None
-        and len(arrays[i.id]["joints"]) >= 2
+        if (a := arrays[i.id])["command"] is not None
+        and (joints := a["joints"]) is not None
+        and len(joints) >= 2
     ]
     if not runs:
         raise Invalid(
