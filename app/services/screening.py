@@ -882,16 +882,11 @@ def _floor(
     every: list[float] = []
     for ds, ids in by_dataset.items():
         policy = bc_jobs.load_model(db, ids[0])
-        errs = []
-        for e in recorded_runs[RECORDED_BC[ds]].values():
-            obs, joints = e.arrays.get("observation"), e.arrays.get("joints")
-            if obs is None or joints is None:
-                continue
-            sim = replay_policy(policy, obs, e.info.step_period, ids[0]).arrays()["joints"]
-            if sim is None:
-                continue
-            n = min(len(sim), len(joints))
-            errs.append(float(np.sqrt(np.mean((sim[:n] - joints[:n]) ** 2))))
+        errs = [
+            r
+            for e in recorded_runs[RECORDED_BC[ds]].values()
+            if (r := _run_rmse(policy, ids[0], e, 1.0)) is not None
+        ]
         out[RECORDED_BC[ds]] = {
             "model_id": ids[0],
             "n_runs": len(errs),
