@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import os
+import tempfile
 import zipfile
 
 import pytest
@@ -15,6 +17,11 @@ from app.storage.models import AuditEvent, Step
 
 def _run(monkeypatch, db, capsys, *args):
     monkeypatch.setenv("APP_DATABASE_URL", db.url)
+    if "APP_DATA_DIR" not in os.environ:
+        # verify reads the heads written down in the data folder: the repository's var/ holds
+        # heads that other tests' exports wrote for copies of the same imported template (one
+        # chain id), with events this copy never had. A fresh folder holds none.
+        monkeypatch.setenv("APP_DATA_DIR", tempfile.mkdtemp(prefix="verify-var-"))
     get_settings.cache_clear()
     try:
         rc = main(["verify", *args])

@@ -221,27 +221,28 @@ def calibrate_time_scale(
         raise Invalid(f"{TIME_SCALED_RBF} is undefined on every calibration stream")
     tried.append((1.0, g1, n1))
     test = gap_test(unrefined, ref, who, settings.alpha)
+    # A gap the calibration half cannot tell from zero is noise: slowing the reach to close it
+    # would fit that half and move the others away (seen on held-out streams). A reach slower
+    # than the target cannot be sped up by waiting.
+    why = None
     if not test["reliable"]:
-        # A gap the calibration half cannot tell from zero is noise: slowing the reach to
-        # close it would fit that half and move the others away (seen on held-out streams).
+        why = (
+            f"no reliable {TIME_SCALED_RBF} gap on the calibration half ({test['text']}): the "
+            "reach is left at its own speed"
+        )
+    elif g1 < 0:
+        why = (
+            f"the policy's reach is already slower than the target ({TIME_SCALED_RBF} gap "
+            f"{g1:+.3f} on the calibration half, {test['text']}), and time-scaling can only "
+            "slow a reach"
+        )
+    if why is not None:
         return {
             "reach_time_scale": 1.0,
             "calibration_gap": g1,
             "tried": [{"scale": 1.0, "gap": g1, "defined": n1}],
             "gap_test": test,
-            "not_refined": f"no reliable {TIME_SCALED_RBF} gap on the calibration half "
-            f"({test['text']}): the reach is left at its own speed",
-        }
-
-    if g1 < 0:
-        return {
-            "reach_time_scale": 1.0,
-            "calibration_gap": g1,
-            "tried": [{"scale": 1.0, "gap": g1, "defined": n1}],
-            "gap_test": test,
-            "not_refined": f"the policy's reach is already slower than the target "
-            f"({TIME_SCALED_RBF} gap {g1:+.3f} on the calibration half, {test['text']}), and "
-            "time-scaling can only slow a reach",
+            "not_refined": why,
         }
 
     def too_slow(g: float | None, n: int) -> bool:
