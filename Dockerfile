@@ -12,7 +12,7 @@ RUN python -m venv .venv \
  && .venv/bin/pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu torch==2.13.0 \
  && .venv/bin/pip install --no-cache-dir -c constraints.txt -e . \
  && .venv/bin/pip install --no-cache-dir -c constraints.txt --no-deps mediapipe==1.2.3 \
- && .venv/bin/python scripts/build_pose_model.py \
+ && .venv/bin/python scripts/build_pose_model.py --model full --model lite --model heavy \
  && touch .venv/.run
 ENV APP_HOST=0.0.0.0
 EXPOSE 8000

@@ -19,6 +19,8 @@ $(VENV)/.run: pyproject.toml constraints.txt
 
 $(VENV)/.dev: $(VENV)/.run
 	$(PIPC) -e '.[dev]'
+	# Lite and Heavy, so that their tests and benchmarks run (landmark files from the npm registry).
+	$(PY) scripts/build_pose_model.py --model lite --model heavy
 	touch $@
 
 setup: $(VENV)/.run

@@ -15,8 +15,12 @@ Each time is printed beside its floor, measured in the same run: the run's matmu
 divided by the matmul rate this machine reaches on exactly those shapes (batch 60, one model's
 layers) with one intra-op thread per worker, all worker threads busy at once, as in training.
 The rate on one thread alone is printed too: the gap between the two is what running both
-cores costs the matmuls themselves. A profile of a few epochs says where the time above the
-floor goes (matmuls, Adam, elementwise head and ReLU kernels, interpreter and data selection).
+cores costs the matmuls themselves. A second floor, the kernel floor, runs nothing but each
+model step's matmuls and its fused Adam update (the two kernels no step can go without), all
+worker threads at once: the run's model steps times that step time is what a trainer with no
+other kernel and no time between kernels would take. A profile of a few epochs says where the
+time above the floors goes (matmuls, Adam, elementwise head and ReLU kernels, interpreter and
+data selection).
 
 The single-model textbook loop (app.bc.train.train_reference) is timed on a shorter schedule and
 extrapolated linearly per epoch (per-epoch cost is constant). Latency is LoadedPolicy.act at
@@ -87,9 +91,39 @@ def _matmul_work(
                 torch.mm(g[li], wt[li], out=dh[li])
 
 
+def _kernel_work(
+    h: list[torch.Tensor],
+    w: list[torch.Tensor],
+    ht: list[torch.Tensor],
+    wt: list[torch.Tensor],
+    g: list[torch.Tensor],
+    z: list[torch.Tensor],
+    gw: list[torch.Tensor],
+    dh: list[torch.Tensor],
+    avg: list[torch.Tensor],
+    sq: list[torch.Tensor],
+    steps: list[torch.Tensor],
+    n: int,
+) -> None:
+    """n training steps of one model with nothing but the two kernels no step can go without:
+    the matmuls of :func:`_matmul_work` and one fused Adam update of every weight (the
+    trainer's call, with its weight decay)."""
+    for _ in range(n):
+        for li in range(len(w)):
+            torch.mm(h[li], w[li], out=z[li])
+            torch.mm(ht[li], g[li], out=gw[li])
+            if li > 0:
+                torch.mm(g[li], wt[li], out=dh[li])
+        torch._fused_adam_(
+            w, gw, avg, sq, [], steps, lr=1e-3, beta1=0.9, beta2=0.999, weight_decay=1e-3,
+            eps=1e-8, amsgrad=False, maximize=False,
+        )  # fmt: skip
+
+
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", DeprecationWarning)
     _MATMUL_WORK = torch.jit.script(_matmul_work)
+    _KERNEL_WORK = torch.jit.script(_kernel_work)
 
 
 def step_flop(sizes: list[int], batch: int) -> float:
@@ -103,7 +137,27 @@ def matmul_rate(sizes: list[int], batch: int, threads: int, reps: int = 5) -> fl
     """Aggregate GFLOP/s of ``threads`` threads (one intra-op thread each) all running the
     training step's matmuls at once; the best of ``reps`` rounds."""
     n = 300
-    flop = step_flop(sizes, batch) * n * threads
+    return (
+        step_flop(sizes, batch)
+        * n
+        * threads
+        / _parallel_best(sizes, batch, threads, reps, n, with_adam=False)
+        / 1e9
+    )
+
+
+def kernel_step_seconds(sizes: list[int], batch: int, threads: int, reps: int = 5) -> float:
+    """Seconds per model step of matmuls + fused Adam alone (:func:`_kernel_work`), with
+    ``threads`` threads all doing it at once: the best of ``reps`` rounds, per thread's step."""
+    n = 300
+    return _parallel_best(sizes, batch, threads, reps, n, with_adam=True) / n
+
+
+def _parallel_best(
+    sizes: list[int], batch: int, threads: int, reps: int, n: int, with_adam: bool
+) -> float:
+    """The shortest wall time of ``reps`` rounds in which ``threads`` threads each run n
+    steps of one model's kernels."""
     barrier = threading.Barrier(threads)
     spans: list[tuple[float, float]] = [(0.0, 0.0)] * threads
 
@@ -124,24 +178,37 @@ def matmul_rate(sizes: list[int], batch: int, threads: int, reps: int = 5) -> fl
             [torch.empty(i, o) for i, o in pairs],
             [torch.empty(batch, i) for i, _ in pairs],
         )
-        _MATMUL_WORK(*args, 30)
+        if with_adam:
+            adam = (
+                [torch.zeros_like(x) for x in w],
+                [torch.zeros_like(x) for x in w],
+                [torch.tensor(0.0) for _ in w],
+            )
+
+            def go(k: int) -> None:
+                _KERNEL_WORK(*args, *adam, k)
+        else:
+
+            def go(k: int) -> None:
+                _MATMUL_WORK(*args, k)
+
+        go(30)
         for _ in range(reps):
             barrier.wait()
             t0 = time.perf_counter()
-            _MATMUL_WORK(*args, n)
+            go(n)
             spans[slot] = (t0, time.perf_counter())
             barrier.wait()
             if slot == 0:
-                wall = max(s[1] for s in spans) - min(s[0] for s in spans)
-                rates.append(flop / wall / 1e9)
+                walls.append(max(s[1] for s in spans) - min(s[0] for s in spans))
 
-    rates: list[float] = []
+    walls: list[float] = []
     pool = [threading.Thread(target=work, args=(i,)) for i in range(threads)]
     for t in pool:
         t.start()
     for t in pool:
         t.join()
-    return max(rates)
+    return min(walls)
 
 
 def profile_breakdown(ds: BCDataset, seed: int, config: TrainConfig, epochs: int = 3) -> dict:
@@ -239,6 +306,18 @@ def main(argv: list[str] | None = None) -> int:
             rates[threads] = matmul_rate(sizes, batch, threads)
         return flop / (rates[threads] * 1e9), threads
 
+    # The kernel floor: every model step's matmuls and its fused Adam update and nothing else,
+    # all worker threads at once; a trainer that launched no other kernel and spent no time
+    # between them would take this long.
+    kernel_step: dict[int, float] = {}
+
+    def kernel_floor(n_seeds: int) -> float:
+        threads = min(len(datasets) * n_seeds, config.workers or cores, cores)
+        if threads not in kernel_step:
+            kernel_step[threads] = kernel_step_seconds(sizes, batch, threads)
+        model_steps = args.epochs * n_seeds * sum(-(-len(ds) // batch) for ds in datasets)
+        return model_steps / threads * kernel_step[threads]
+
     prof = profile_breakdown(datasets[0], args.seed, config)
 
     # Single-model baseline, same process, shorter schedule.
@@ -274,6 +353,8 @@ def main(argv: list[str] | None = None) -> int:
         rates[threads] = max(rates[threads], matmul_rate(sizes, batch, threads))
     floor_two, threads_two = floor(1)
     floor_repro, threads_repro = floor(len(seeds)) if seeds else (None, 0)
+    kernel_two = kernel_floor(1)
+    kernel_repro = kernel_floor(len(seeds)) if seeds else None
 
     # Serving latency at batch 1, one thread (as in the control loop).
     configure_thread()
@@ -345,7 +426,17 @@ def main(argv: list[str] | None = None) -> int:
             f"floor: matmul FLOP / measured rate, {threads_two} thread(s) busy",
             "≤ 15 s" if paper else "≤ 15 s at 500 epochs",
             15.0 if paper else None,
-        )
+        ),
+        row(
+            f"BC kernel floor, both models: matmuls + fused Adam alone, {threads_two} "
+            "thread(s) busy",
+            kernel_two,
+            "s",
+            stacked_seconds,
+            "the stacked trainer's run above",
+            "≤ 15 s" if paper else "",
+            15.0 if paper else None,
+        ),
     ]
     if repro_seconds is not None and floor_repro is not None:
         rows.append(
@@ -357,6 +448,19 @@ def main(argv: list[str] | None = None) -> int:
                 floor_repro,
                 f"floor: matmul FLOP / measured rate, {threads_repro} thread(s) busy",
                 "≤ 40 s" if paper else "≤ 40 s at 500 epochs",
+                40.0 if paper else None,
+            )
+        )
+    if repro_seconds is not None and kernel_repro is not None:
+        rows.append(
+            row(
+                f"BC kernel floor, {len(seeds)} seeds × both models: matmuls + fused Adam "
+                f"alone, {threads_repro} thread(s) busy",
+                kernel_repro,
+                "s",
+                repro_seconds,
+                "the stacked trainer's run above",
+                "≤ 40 s" if paper else "",
                 40.0 if paper else None,
             )
         )
@@ -398,6 +502,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     us = prof["step_us"]
     one_step_floor = step_flop(sizes, batch) / (rates[1] * 1e9) * 1e6
+    print(
+        "kernel floor per model step (matmuls + fused Adam alone): "
+        + ", ".join(f"{t} thread(s) busy {v * 1e6:.0f} µs" for t, v in sorted(kernel_step.items()))
+    )
     print(
         f"one model's step, one thread: {prof['step_ms_wall'] * 1e3:.0f} µs wall, "
         f"{prof['step_ms_cpu'] * 1e3:.0f} µs CPU (matmul floor {one_step_floor:.0f} µs): "
@@ -451,6 +559,9 @@ def main(argv: list[str] | None = None) -> int:
             "floor_seconds": floor_two,
             "reproduction_train_seconds": repro_seconds,
             "reproduction_floor_seconds": floor_repro,
+            "kernel_floor_seconds": kernel_two,
+            "reproduction_kernel_floor_seconds": kernel_repro,
+            "kernel_step_us": {str(t): v * 1e6 for t, v in kernel_step.items()},
             "matmul_gflops": {str(t): r for t, r in rates.items()},
             "matmul_mflop_per_sample": sample_flop / 1e6,
             "step_profile": prof,

@@ -16,7 +16,8 @@
     MediaPipe 1.2.3 exposes no thread setting (BaseOptions holds only the model and the
     delegate), so the options measured are the running mode and the input size; the process
     CPU time per estimate is printed beside its wall time, which shows how many cores it uses.
-    The pose-thread settings (lead quantile, niceness) are measured in (b) (--thread-variants).
+    The pose-thread settings (lead quantile, niceness, CPU pinning) are measured in (b)
+    (--thread-variants).
 
 Targets (issue 17): frame→command p99 ≤ 25 ms with the Full model, the floor being the pose
 latency alone in the same run; period jitter (start of a step minus its deadline) p99 ≤ 5 ms.
@@ -188,11 +189,15 @@ def row(figure: str, value: float, unit: str, baseline: float | None, label: str
             "baseline_label": label, "ratio": ratio, "target": target, "met": met}  # fmt: skip
 
 
-def parse_variants(text: str) -> list[tuple[float, int]]:
+def parse_variants(text: str) -> list[tuple[float, int, str]]:
+    """LEAD_QUANTILE:NICE[:PIN],... with PIN "none" (the default) or "auto" (the pose thread and
+    MediaPipe's threads on one core, the loop on the others: ``split_cpus``)."""
     out = []
     for part in text.split(","):
-        q, _, nice = part.partition(":")
-        out.append((float(q), int(nice or 0)))
+        q, nice, pin = (part.split(":") + ["", ""])[:3]
+        if (pin or "none") not in ("auto", "none"):
+            raise argparse.ArgumentTypeError(f"pin must be auto or none, not {pin!r}")
+        out.append((float(q), int(nice or 0), pin or "none"))
     return out
 
 
@@ -210,8 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--epochs", type=int, default=2)
     p.add_argument("--warmup-s", type=float, default=2.0, help="pose thread runs before (b)")
     p.add_argument(
-        "--thread-variants", type=parse_variants, default=parse_variants("0.995:5,1:5,0.99:5,0.995:0"),
-        help="pose-thread runs (b) as LEAD_QUANTILE:NICE,...; the first is the default under test",
+        "--thread-variants", type=parse_variants, default=parse_variants("0.995:5:none,0.995:5:auto,0.99:5:none,0.995:0:none"),
+        help="pose-thread runs (b) as LEAD_QUANTILE:NICE:PIN,...; the first is the default",
     )  # fmt: skip
     p.add_argument("--data", type=Path, default=DATA)
     p.add_argument("--json", type=Path, default=None)
@@ -260,11 +265,15 @@ def main(argv: list[str] | None = None) -> int:
             sync.close()
         b = "b_video_mediapipe_thread_sim_bc"
         leads: dict[str, float] = {}
-        for i, (quantile, nice) in enumerate(args.thread_variants):
-            name = b if i == 0 else f"{b}_q{quantile:g}_nice{nice}"
+        main_cpus = os.sched_getaffinity(0)
+
+        def threaded_run(name: str, path: Path, quantile: float, nice: int, pin: str) -> None:
+            # Each run starts from the whole machine: a pinned run's loop thread (this one)
+            # is pinned by its start().
+            os.sched_setaffinity(0, main_cpus)
             threaded = ThreadedVideoPoseInput(
-                str(video), clock=clock, window=args.steps + 100, lead_quantile=quantile,
-                nice=nice,
+                str(video), path, clock=clock, window=args.steps + 100, lead_quantile=quantile,
+                nice=nice, cpus="auto" if pin == "auto" else None,
             )  # fmt: skip
             threads["pose_thread"] = thread_count()
             # The controller starts its pose thread at start-up, long before an episode: let
@@ -281,6 +290,24 @@ def main(argv: list[str] | None = None) -> int:
                 leads[name] = threaded.lead_s() * 1e3
             finally:
                 threaded.close()
+
+        for i, (quantile, nice, pin) in enumerate(args.thread_variants):
+            name = b if i == 0 else f"{b}_q{quantile:g}_nice{nice}_pin-{pin}"
+            threaded_run(name, model_path_for("full"), quantile, nice, pin)
+        # The other models, built, with the default thread settings: what a lab gives up or
+        # gains in the whole path by choosing one.
+        quantile, nice, pin = args.thread_variants[0]
+        other_runs: dict[str, str] = {}
+        for model in POSE_MODELS:
+            if model == "full":
+                continue
+            try:
+                check_pose_model(model_path_for(model))
+            except PoseModelError:
+                continue
+            other_runs[model] = f"b_video_{model}_thread_sim_bc"
+            threaded_run(other_runs[model], model_path_for(model), quantile, nice, pin)
+        os.sched_setaffinity(0, main_cpus)
         pose_latency = results[b]["pose_latency"]
 
         frames = read_frames(video)
@@ -352,6 +379,13 @@ def main(argv: list[str] | None = None) -> int:
             rb0["frame_to_command"]["p99"], "ms", rb0["pose"]["p99"],
             "pose p99 in that step, same run"),
     ]  # fmt: skip
+    for model, name in other_runs.items():
+        fm = results[name]["frame_to_command"]
+        rows.append(row(f"camera→robot frame→command p99 ({model.capitalize()}, pose thread)",
+                        fm["p99"], "ms", results[name]["pose_latency"]["p99"],
+                        f"{model.capitalize()} pose latency p99 alone (floor), same run",
+                        f"p99 ≤ {TARGET_FRAME_TO_COMMAND_MS:g} ms (the issue's is for Full)",
+                        fm["p99"] <= TARGET_FRAME_TO_COMMAND_MS))  # fmt: skip
     ref = models["full"]["latency_ms"]
     rows.append(row("pose compute per frame p50, full (process CPU)", models["full"]["cpu_ms"]["p50"],
                     "ms", ref["p50"], "Full latency p50 on the same frames"))  # fmt: skip

@@ -458,6 +458,55 @@ def test_pose_thread_hands_over_the_newest_pose_and_refuses_old_ones(pose_model,
         pose.close()
 
 
+def test_pose_thread_pins_mediapipe_to_its_cpus_and_the_loop_off_them(pose_model, person_video):  # noqa: F811
+    import os
+    import threading
+
+    from app.controller.loop import ThreadedVideoPoseInput, split_cpus
+
+    allowed = frozenset(os.sched_getaffinity(0))
+    assert split_cpus(None) == (frozenset(), frozenset())
+    with pytest.raises(ValueError, match="not among"):
+        split_cpus({max(allowed) + 1})
+    with pytest.raises(ValueError, match="'auto', None"):
+        split_cpus("all")
+    if len(allowed) < 2:
+        assert split_cpus("auto") == (frozenset(), frozenset())
+        pytest.skip("pinning needs two CPUs")
+    pose_cpus, loop_cpus = split_cpus("auto")
+    assert pose_cpus == {max(allowed)} and loop_cpus == allowed - pose_cpus
+
+    before = {int(t) for t in os.listdir("/proc/self/task")}
+    clock = FakeClock()
+    gate = GatedCapture(person_video)
+    seen: dict[str, frozenset[int]] = {}
+
+    def loop_thread() -> None:
+        pose.start(clock.now())  # what the loop calls first, in its own thread
+        seen["loop"] = frozenset(os.sched_getaffinity(0))
+
+    pose = ThreadedVideoPoseInput(
+        str(person_video), pose_model, clock, fixed_lead_s=0.02, capture=gate, cpus="auto"
+    )
+    try:
+        started = {int(t) for t in os.listdir("/proc/self/task")} - before
+        # The pose thread and every thread MediaPipe started for its landmarker.
+        assert len(started) >= 2
+        assert {frozenset(os.sched_getaffinity(t)) for t in started} == {pose_cpus}
+        gate.allow(1)
+        clock.advance(0.1)
+        wait_for(lambda: pose.estimates == 1)
+        assert pose.error is None
+        t = threading.Thread(target=loop_thread)
+        t.start()
+        t.join()
+        assert seen["loop"] == loop_cpus
+        # The thread that made the input is not moved.
+        assert frozenset(os.sched_getaffinity(0)) == allowed
+    finally:
+        pose.close()
+
+
 def test_the_loop_never_waits_for_the_pose_thread(pose_model, person_video):  # noqa: F811
     from app.controller.loop import ThreadedVideoPoseInput
 

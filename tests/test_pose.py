@@ -196,9 +196,9 @@ def test_model_names_and_running_modes(pose_model, astronaut, tmp_path):
     assert Settings(data_dir=tmp_path, pose_model="lite").pose_model == "lite"
     with pytest.raises(ValueError):
         Settings(data_dir=tmp_path, pose_model="medium")
-    # A lite/heavy bundle that is not built says how to build it from a brought file.
+    # A lite/heavy bundle that is not built says how to build it.
     missing_lite = tmp_path / "pose_landmarker_lite.task"
-    with pytest.raises(PoseModelError, match="--model lite --landmark-tflite"):
+    with pytest.raises(PoseModelError, match="build_pose_model.py --model lite`"):
         check_pose_model(missing_lite)
     # IMAGE mode detects afresh on every frame; it finds the same arm as VIDEO mode.
     with PoseEstimator(pose_model) as v, PoseEstimator(pose_model, running_mode="image") as i:
@@ -209,22 +209,54 @@ def test_model_names_and_running_modes(pose_model, astronaut, tmp_path):
         PoseEstimator(pose_model, running_mode="live")
 
 
-def test_build_script_names_the_missing_lite_file(tmp_path):
-    out = subprocess.run(
-        [sys.executable, str(BUILD_SCRIPT), "--model", "lite", "--out", str(tmp_path / "l.task")],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
-    assert out.returncode == 2
-    assert "mediapipe==0.10.21 wheel lacks" in out.stderr
-    assert "mediapipe/modules/pose_landmark/pose_landmark_lite.tflite" in out.stderr
-    assert "--landmark-tflite" in out.stderr
+def _build(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, str(BUILD_SCRIPT), *args], capture_output=True, text=True, timeout=120
+    )
+
+
+def test_build_script_refuses_what_it_cannot_fetch_or_check(tmp_path):
+    import http.server
+    import threading
+
+    # A registry that cannot be reached: exit 2, one message naming the package and the way
+    # out, and no bundle that looks finished.
+    out = _build("--model", "lite", "--out", str(tmp_path / "l.task"),
+                 "--npm-registry", "http://127.0.0.1:9")  # fmt: skip
+    assert out.returncode == 2, out.stdout
+    assert "cannot fetch @mediapipe/pose@0.5.1675469404" in out.stderr
+    assert "pose_landmark_lite.tflite" in out.stderr and "--landmark-tflite" in out.stderr
     assert not (tmp_path / "l.task").exists()
-    out = subprocess.run(
-        [sys.executable, str(BUILD_SCRIPT), "--model", "heavy",
-         "--landmark-tflite", str(tmp_path / "none.tflite"), "--out", str(tmp_path / "h.task")],
-        capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+
+    # A registry that answers with other bytes than the pinned tarball: refused by sha256.
+    class Wrong(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:  # noqa: N802 - http.server's name
+            body = b"not the pinned tarball"
+            self.send_response(200)
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args: object) -> None:
+            pass
+
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Wrong)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        out = _build("--model", "heavy", "--out", str(tmp_path / "h.task"),
+                     "--npm-registry", f"http://127.0.0.1:{server.server_port}")  # fmt: skip
+    finally:
+        server.shutdown()
+    assert out.returncode == 2
+    assert "not the pinned" in out.stderr and "refused" in out.stderr
+    assert not (tmp_path / "h.task").exists()
+    assert not list((tmp_path / "npm").glob("*.tgz")), "a refused download must not be cached"
+
+    out = _build("--model", "heavy", "--landmark-tflite", str(tmp_path / "none.tflite"),
+                 "--out", str(tmp_path / "h.task"))  # fmt: skip
     assert out.returncode == 2 and "is not a file" in out.stderr
+    out = _build("--model", "lite", "--model", "heavy", "--out", str(tmp_path / "x.task"))
+    assert out.returncode == 2 and "--out goes with exactly one --model" in out.stderr
 
 
 @pytest.mark.parametrize("name", ["lite", "heavy"])
@@ -235,7 +267,7 @@ def test_other_models_find_the_astronaut_when_built(name, pose_model, astronaut)
     try:
         check_pose_model(path)
     except PoseModelError as e:
-        pytest.skip(f"{name} not built (needs its TFLite file, no registry wheel has it): {e}")
+        pytest.skip(f"{name} not built (scripts/build_pose_model.py --model {name}): {e}")
     with PoseEstimator(path) as est, PoseEstimator(pose_model) as full:
         s, f = est.estimate(astronaut, 0), full.estimate(astronaut, 0)
     assert s.ok and 0.12 < np.linalg.norm(s.wrist - s.elbow) < 0.40

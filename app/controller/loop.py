@@ -43,6 +43,7 @@ Safety.
 from __future__ import annotations
 
 import abc
+import contextlib
 import os
 import threading
 import time
@@ -182,6 +183,40 @@ WARMUP_ESTIMATES = 3
 MIN_SCHEDULE_SAMPLES = 20
 
 
+def split_cpus(cpus: Any = None) -> tuple[frozenset[int], frozenset[int]]:
+    """(pose CPUs, loop CPUs) for the pose thread and the thread that runs the loop.
+
+    ``None`` (the default): nothing is pinned (two empty sets). "auto": with two or more CPUs
+    allowed to this process, the pose model gets the last one to itself and the loop the
+    others (with one CPU nothing is pinned). A collection pins the pose to it and the loop to
+    the rest. Pinning is a choice, not the default: on the 2-core machine it did not shorten
+    the estimate's tail (scripts/bench_controller.py runs both, "pin-auto" and "pin-none").
+    """
+    if cpus is None or not hasattr(os, "sched_getaffinity"):
+        return frozenset(), frozenset()
+    allowed = frozenset(os.sched_getaffinity(0))
+    if isinstance(cpus, str):
+        if cpus != "auto":
+            raise ValueError(f"cpus must be 'auto', None or a set of CPU numbers, not {cpus!r}")
+        if len(allowed) < 2:
+            return frozenset(), frozenset()
+        pose = frozenset({max(allowed)})
+    else:
+        pose = frozenset(int(c) for c in cpus)
+        if not pose or not pose <= allowed:
+            raise ValueError(
+                f"pose CPUs {sorted(pose)} are not among this process's {sorted(allowed)}"
+            )
+    return pose, (allowed - pose) or allowed
+
+
+def _thread_ids() -> set[int]:
+    try:
+        return {int(t) for t in os.listdir("/proc/self/task")}
+    except OSError:
+        return set()
+
+
 class LatestPoseInput(PoseInput):
     """The latest pose pushed from elsewhere (browser camera, pose thread), if younger than
     ``max_age_s`` measured from its frame's time (``captured_at``, default: when pushed)."""
@@ -226,6 +261,9 @@ class ThreadedVideoPoseInput(LatestPoseInput):
     ``nice``: the pose thread, and the MediaPipe threads it starts (they inherit it), run at
     this niceness above the loop's, so that on two cores a step due now is not queued behind
     the model; 0 keeps them equal. The landmarker is created in the thread for that reason.
+    ``cpus`` (:func:`split_cpus`): the pose thread and every thread MediaPipe starts for it run
+    on ``pose_cpus``; :meth:`start`, which the loop calls in its own thread, keeps that thread
+    on ``loop_cpus``.
 
     ``latencies_ms`` (capture → pose published) and ``estimates`` are for benchmarks and the
     live view; ``error`` holds the last exception of the thread (which keeps going).
@@ -244,6 +282,7 @@ class ThreadedVideoPoseInput(LatestPoseInput):
         window: int = 200,
         capture: Any = None,
         nice: int = DEFAULT_POSE_NICE,
+        cpus: Any = None,
         **options: Any,
     ) -> None:
         import cv2
@@ -268,6 +307,7 @@ class ThreadedVideoPoseInput(LatestPoseInput):
             )
         self.path = source
         self.nice = int(nice)
+        self.pose_cpus, self.loop_cpus = split_cpus(cpus)
         self.period_s = float(period_s)
         self.lead_quantile = float(lead_quantile)
         self.margin_s = float(margin_s)
@@ -295,6 +335,9 @@ class ThreadedVideoPoseInput(LatestPoseInput):
 
     # -- what the loop calls (never blocks on the thread) ------------------------------------
     def start(self, t0: float) -> None:
+        # Called by the loop in its own thread: that thread keeps off the pose model's core.
+        if self.loop_cpus:
+            os.sched_setaffinity(0, self.loop_cpus)
         with self._lock:
             self._ticks.clear()
             self._anchor = float(t0)
@@ -365,6 +408,16 @@ class ThreadedVideoPoseInput(LatestPoseInput):
             self._stop_event.wait(min(remaining, 0.002) if remaining > 0.002 else 0.0002)
         return False
 
+    def _pin_new_threads(self, before: set[int]) -> None:
+        """Pin the threads started since ``before`` (MediaPipe's graph and its Python call
+        dispatcher) to the pose CPUs: threads that another thread started inherit that one's
+        CPUs, not the pose thread's."""
+        if not self.pose_cpus:
+            return
+        for tid in _thread_ids() - before:
+            with contextlib.suppress(OSError):  # a thread that has ended since
+                os.sched_setaffinity(tid, self.pose_cpus)
+
     def _grab(self) -> bool:
         ok = self.cap.grab()
         if not ok and not self.is_camera:
@@ -379,7 +432,11 @@ class ThreadedVideoPoseInput(LatestPoseInput):
             if self.nice and hasattr(os, "setpriority"):
                 # Linux: 0 is the calling thread, and threads started from it inherit this.
                 os.setpriority(os.PRIO_PROCESS, 0, os.getpriority(os.PRIO_PROCESS, 0) + self.nice)
+            before = _thread_ids()
+            if self.pose_cpus:
+                os.sched_setaffinity(0, self.pose_cpus)
             self.estimator = PoseEstimator(model_path, **options)
+            self._pin_new_threads(before)
         except Exception as e:  # noqa: BLE001 - raised again in __init__
             self.error = e
             return

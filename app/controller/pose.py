@@ -9,8 +9,9 @@ the last good numbers: whoever builds the state decides how to bridge a gap.
 Model: MediaPipe 1.x ships no model and nothing is downloaded at run time. The app uses
 ``build/pose_landmarker_<name>.task`` (``POSE_MODELS``: lite, full, heavy; default full,
 setting ``APP_POSE_MODEL``), built offline by ``scripts/build_pose_model.py --model NAME``.
-Only "full" can be built from the registry alone (the MediaPipe 0.10.21 wheel carries its
-TFLite file); lite and heavy need their landmark TFLite file given to the build script.
+The detector and the full landmark model come from the MediaPipe 0.10.21 wheel, lite and heavy
+from the legacy Pose solution's web package on the npm registry (whose full model is the
+wheel's, byte for byte); ``make setup`` builds full, ``make setup-dev`` all three.
 ``check_pose_model`` is the start-up check; its error says how to build the model.
 
 Sources:
@@ -106,9 +107,9 @@ def check_pose_model(path: str | Path = DEFAULT_MODEL_PATH) -> None:
         how = f"build it with `{BUILD_COMMAND}` (offline from the registry, about a minute)"
     else:
         how = (
-            f"build it with `{BUILD_COMMAND} --model {variant} --landmark-tflite "
-            f"pose_landmark_{variant}.tflite` (MediaPipe's registry wheels carry only the full "
-            "landmark model; the lite and heavy ones must be brought as files)"
+            f"build it with `{BUILD_COMMAND} --model {variant}` (its landmark model comes from "
+            "the @mediapipe/pose package on the npm registry; or pass a file you have with "
+            "--landmark-tflite PATH)"
         )
     if not path.is_file():
         raise PoseModelError(f"pose model not found at {path}: {how}")
