@@ -93,7 +93,9 @@ def _commit() -> str | None:
                        text=True)  # fmt: skip
     if r.returncode != 0:
         return None
-    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+    # The results file itself is not a change to what was measured.
+    dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
+                            ":!bench-results.json"], cwd=ROOT,
                            capture_output=True, text=True).stdout.strip()  # fmt: skip
     return r.stdout.strip() + ("+changes" if dirty else "")
 
@@ -112,14 +114,16 @@ def print_table(results: dict, previous: dict | None = None) -> None:
         for r in part.get("table") or []:
             before[(name, r["figure"])] = r.get("value")
     was = f"previous run ({(previous or {}).get('commit') or 'unknown commit'})"
-    print(f"| part | figure | value | unit | floor or baseline (same run) | ratio | target | met "
-          f"| {was} |")  # fmt: skip
+    print(f"| part (commit it ran at) | figure | value | unit | floor or baseline (same run) "
+          f"| ratio | target | met | {was} |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|---|")
     for name, part in results["parts"].items():
+        at = (part.get("measured_at") or {}).get("commit") or results.get("commit")
+        label = f"{name} ({at})" if at else name
         try:
             rows = part.get("table") or rows_of(name, part)
         except (KeyError, TypeError, ZeroDivisionError) as e:
-            print(f"| {name} | figures not in the expected form ({e}) | | | | | | |")
+            print(f"| {label} | figures not in the expected form ({e}) | | | | | | |")
             continue
         for r in rows:
             base = ""
@@ -127,7 +131,7 @@ def print_table(results: dict, previous: dict | None = None) -> None:
                 base = f"{_fmt(r['baseline'])} ({r.get('baseline_label', '')})"
             ratio = "" if r.get("ratio") is None else f"{r['ratio']:.2f}×"
             prev = _fmt(before.get((name, r["figure"])))
-            print(f"| {name} | {r['figure']} | {_fmt(r['value'])} | {r.get('unit', '')} | {base} "
+            print(f"| {label} | {r['figure']} | {_fmt(r['value'])} | {r.get('unit', '')} | {base} "
                   f"| {ratio} | {r.get('target', '')} | {_fmt(r.get('met'))} | {prev} |")  # fmt: skip
 
 
@@ -135,7 +139,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--only", action="append", choices=sorted(PARTS))
     ap.add_argument("--out", type=Path, default=ROOT / "bench-results.json")
+    ap.add_argument(
+        "--table", type=Path, nargs="?", const=Path("-"), default=None, metavar="PREVIOUS",
+        help="run nothing: print the table of --out (beside PREVIOUS, a bench-results.json)",
+    )  # fmt: skip
     args = ap.parse_args(argv)
+    if args.table is not None:
+        current = _previous(args.out)
+        if current is None:
+            print(f"no figures in {args.out}", file=sys.stderr)
+            return 2
+        print_table(current, None if str(args.table) == "-" else _previous(args.table))
+        return 0
     previous = _previous(args.out)
     results: dict[str, Any] = {
         "when": datetime.now(UTC).isoformat(),
@@ -164,11 +179,17 @@ def main(argv: list[str] | None = None) -> int:
             continue
         results["parts"][name] = part = json.loads(out.read_text())
         part["table"] = rows_of(name, part)
+        # A partial run keeps other parts' figures: each part says when and where it ran.
+        part["measured_at"] = {"commit": results["commit"], "when": results["when"]}
         out.unlink()
         print()
     if previous is not None and args.only:  # a partial run keeps the other parts' figures
         for name, part in previous.get("parts", {}).items():
+            part.setdefault(
+                "measured_at", {"commit": previous.get("commit"), "when": previous.get("when")}
+            )
             results["parts"].setdefault(name, part)
+    results["parts"] = {n: results["parts"][n] for n in PARTS if n in results["parts"]}
     args.out.write_text(json.dumps(results, indent=2))
     print("## all benchmarks")
     print_table(results, previous)
