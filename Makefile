@@ -20,7 +20,8 @@ $(VENV)/.run: pyproject.toml constraints.txt
 $(VENV)/.dev: $(VENV)/.run
 	$(PIPC) -e '.[dev]'
 	# Lite and Heavy, so that their tests and benchmarks run (landmark files from the npm registry).
-	$(PY) scripts/build_pose_model.py --model lite --model heavy
+	# Optional models: without the registry their tests skip and say why, the rest goes on.
+	$(PY) scripts/build_pose_model.py --model lite --model heavy || echo "lite/heavy pose models not built"
 	touch $@
 
 setup: $(VENV)/.run
