@@ -84,6 +84,8 @@ def test_episode_live_stream_and_estop(controller, imported_db):
         ep = s.get(Episode, eid)
         n_steps = s.scalar(select(func.count()).where(Step.episode_id == eid))
         assert not ep.incomplete and ep.n_steps == 60 == n_steps and ep.content_hash
+        # Where its poses came from: the replayed episode.
+        assert ep.flags == ["mode:wizard_of_oz", f"pose:replay:episode {replay}"]
 
     # E-stop during a second episode: it ends at once, stays incomplete, and blocks new ones.
     with imported_db.write() as s:

@@ -586,3 +586,47 @@ def test_controller_pose_in_step_estimates_inside_the_step(imported_db, pose_mod
         assert 0.12 < np.linalg.norm(np.asarray(sample.wrist) - np.asarray(sample.elbow)) < 0.40
     finally:
         c.close()
+
+
+@pytest.mark.parametrize("model", ["lite", "full"])
+def test_episode_names_the_pose_source_and_model_that_made_it(
+    model,
+    imported_db,
+    pose_model,
+    person_video,
+    client_for,  # noqa: F811
+):
+    """Lite, Full and Heavy place the same arm centimetres apart: an episode says which one
+    produced its observations, on its page and in its export."""
+    from app.controller.pose import PoseModelError, check_pose_model, model_path_for
+    from app.controller.service import Controller, EpisodeRequest
+    from app.storage.models import Episode
+    from tests.conftest import replay_and_trial
+
+    try:
+        check_pose_model(model_path_for(model))
+    except PoseModelError as e:
+        pytest.skip(f"{model} not built: {e}")
+    replay, trial = replay_and_trial(imported_db, "wizard_of_oz", study_id=3)
+    c = Controller(imported_db, "sim", None, None, "video", str(person_video), None,
+                   pose_model=model)  # fmt: skip
+    try:
+        assert c.state()["pose_thread"]["model"] == f"pose_landmarker_{model}.task"
+        eid = c.start_episode(
+            EpisodeRequest(
+                trial_id=trial,
+                mode="wizard_of_oz",
+                study_id=3,
+                replay_episode_id=replay.id,
+                steps=10,
+            )  # fmt: skip
+        )
+        wait_for(lambda: not c.running, timeout=30)
+    finally:
+        c.close()
+    with imported_db.read() as s:
+        ep = s.get(Episode, eid)
+        assert ep.flags == ["mode:wizard_of_oz", f"pose:video:{model}"] and ep.n_steps == 10
+    client = client_for(imported_db)
+    assert f"pose:video:{model}" in client.get(f"/episodes/{eid}").text
+    assert f"pose:video:{model}" in client.get(f"/api/episodes/{eid}").json()["flags"]

@@ -207,7 +207,10 @@ class Controller:
                 steps=req.steps, step_period=req.step_period, watchdog_s=self.watchdog_s
             )
             recorder = EpisodeRecorder(
-                self.db, req.trial_id, req.step_period, flags=[f"mode:{req.mode}"]
+                self.db,
+                req.trial_id,
+                req.step_period,
+                flags=[f"mode:{req.mode}", self._pose_flag(req)],
             )
             try:
                 episode_id = recorder.start()
@@ -218,6 +221,13 @@ class Controller:
             )
             self._thread.start()
             return episode_id
+
+    def _pose_flag(self, req: EpisodeRequest) -> str:
+        """Where the episode's poses come from, kept with it: the live sources name their
+        model, since Lite, Full and Heavy place the same arm centimetres apart (README)."""
+        if self.pose_kind == "replay":
+            return f"pose:replay:episode {req.replay_episode_id}"
+        return f"pose:{self.pose_kind}:{self.pose_model}"
 
     def _diversion_params(self, req: EpisodeRequest, r_div: float | None) -> DiversionParams | None:
         rbf = req.mode.partition(":")[2]

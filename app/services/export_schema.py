@@ -194,7 +194,12 @@ TABLES: tuple[Table, ...] = (
             Col("complete", "boolean", "the recording ended normally and is hashed"),
             Col("excluded", "boolean", "excluded from training and statistics (kept)"),
             Col("excluded_reason", "string", "why it is excluded (a redo says redo: …)"),
-            Col("flags", "string", "flags separated by ';' (e.g. frozen_pose, estop)"),
+            Col(
+                "flags",
+                "string",
+                "flags separated by ';' (e.g. frozen_pose, estopped; a recorded "
+                "episode's mode:MODE and pose:SOURCE:MODEL, e.g. pose:video:full)",
+            ),
             Col("content_sha256", "string", "sha256 of the episode's step arrays"),
             Col("source", "string", "controller, or the published file it was imported from"),
         ),
