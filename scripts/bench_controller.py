@@ -213,7 +213,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--frames", type=int, default=150, help="frames per variant in (d)")
     p.add_argument("--epochs", type=int, default=2)
-    p.add_argument("--warmup-s", type=float, default=2.0, help="pose thread runs before (b)")
+    # 10 s: the pose thread's schedule window (200 estimates at 20 Hz) is full, as it is in a
+    # controller that has been up that long; with 2 s it holds ~40, whose 99.5 % quantile is
+    # their maximum, and more steps miss their pose (seen: 4 of 8 runs after 2 s had a
+    # frame→command p99 one period higher, 0 of 6 after 8 s).
+    p.add_argument("--warmup-s", type=float, default=10.0, help="pose thread runs before (b)")
     p.add_argument(
         "--thread-variants", type=parse_variants, default=parse_variants("0.995:5:none,0.995:5:auto,0.99:5:none,0.995:0:none"),
         help="pose-thread runs (b) as LEAD_QUANTILE:NICE:PIN,...; the first is the default",
