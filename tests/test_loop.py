@@ -592,9 +592,9 @@ def test_controller_pose_in_step_estimates_inside_the_step(imported_db, pose_mod
 def test_episode_names_the_pose_source_and_model_that_made_it(
     model,
     imported_db,
-    pose_model,
+    pose_model,  # noqa: F811 - the imported fixture: builds Full if it is missing
     person_video,
-    client_for,  # noqa: F811
+    client_for,
 ):
     """Lite, Full and Heavy place the same arm centimetres apart: an episode says which one
     produced its observations, on its page and in its export."""
