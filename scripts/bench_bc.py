@@ -109,11 +109,7 @@ def _kernel_work(
     the matmuls of :func:`_matmul_work` and one fused Adam update of every weight (the
     trainer's call, with its weight decay)."""
     for _ in range(n):
-        for li in range(len(w)):
-            torch.mm(h[li], w[li], out=z[li])
-            torch.mm(ht[li], g[li], out=gw[li])
-            if li > 0:
-                torch.mm(g[li], wt[li], out=dh[li])
+        _matmul_work(h, w, ht, wt, g, z, gw, dh, 1)
         torch._fused_adam_(
             w, gw, avg, sq, [], steps, lr=1e-3, beta1=0.9, beta2=0.999, weight_decay=1e-3,
             eps=1e-8, amsgrad=False, maximize=False,

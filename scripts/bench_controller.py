@@ -300,17 +300,19 @@ def main(argv: list[str] | None = None) -> int:
             threaded_run(name, model_path_for("full"), quantile, nice, pin)
         # The other models, built, with the default thread settings: what a lab gives up or
         # gains in the whole path by choosing one.
-        quantile, nice, pin = args.thread_variants[0]
-        other_runs: dict[str, str] = {}
+        others: dict[str, Path] = {}
+        missing: dict[str, str] = {}
         for model in POSE_MODELS:
-            if model == "full":
-                continue
-            try:
-                check_pose_model(model_path_for(model))
-            except PoseModelError:
-                continue
-            other_runs[model] = f"b_video_{model}_thread_sim_bc"
-            threaded_run(other_runs[model], model_path_for(model), quantile, nice, pin)
+            if model != "full":
+                try:
+                    check_pose_model(model_path_for(model))
+                    others[model] = model_path_for(model)
+                except PoseModelError as e:
+                    missing[model] = str(e)
+        quantile, nice, pin = args.thread_variants[0]
+        other_runs = {model: f"b_video_{model}_thread_sim_bc" for model in others}
+        for model, path in others.items():
+            threaded_run(other_runs[model], path, quantile, nice, pin)
         os.sched_setaffinity(0, main_cpus)
         pose_latency = results[b]["pose_latency"]
 
@@ -318,15 +320,7 @@ def main(argv: list[str] | None = None) -> int:
         frames = [frames[k % len(frames)] for k in range(args.frames)]
         full = model_path_for("full")
         variants: dict[str, dict[str, Any]] = {"full": {"path": full}}
-        missing: dict[str, str] = {}
-        for name in POSE_MODELS:
-            if name == "full":
-                continue
-            try:
-                check_pose_model(model_path_for(name))
-                variants[name] = {"path": model_path_for(name)}
-            except PoseModelError as e:
-                missing[name] = str(e)
+        variants.update({name: {"path": path} for name, path in others.items()})
         variants["full_image_mode"] = {"path": full, "mode": "image"}
         variants["full_320x240"] = {"path": full, "size": (320, 240)}
         models = compare_models(frames, variants)
