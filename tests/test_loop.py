@@ -630,3 +630,19 @@ def test_episode_names_the_pose_source_and_model_that_made_it(
     client = client_for(imported_db)
     assert f"pose:video:{model}" in client.get(f"/episodes/{eid}").text
     assert f"pose:video:{model}" in client.get(f"/api/episodes/{eid}").json()["flags"]
+
+
+def test_controller_pose_cpus_option(imported_db, pose_model, person_video):  # noqa: F811
+    from app.controller.loop import split_cpus
+    from app.controller.service import Controller, main
+
+    for choice, want in ((None, (frozenset(), frozenset())), ("auto", split_cpus("auto"))):
+        c = Controller(imported_db, "sim", None, None, "video", str(person_video), None,
+                       pose_cpus=choice)  # fmt: skip
+        try:
+            assert (c.pose_thread.pose_cpus, c.pose_thread.loop_cpus) == want
+        finally:
+            c.close()
+    with pytest.raises(SystemExit) as exc:
+        main(["--pose", "video", "--video", str(person_video), "--pose-cpus", "all"])
+    assert exc.value.code == 2

@@ -119,6 +119,7 @@ class Controller:
         browser_period_s: float = browser_camera.DEFAULT_PERIOD_S,
         pose_model: str = DEFAULT_POSE_MODEL,
         pose_in_step: bool = False,
+        pose_cpus: str | None = None,
     ) -> None:
         self.db = db
         self.clock = clock or MonotonicClock()
@@ -143,7 +144,9 @@ class Controller:
             self._live_pose = VideoPoseInput(source, model_path)
         elif pose in ("camera", "video"):
             # Capture and pose in their own thread: a step never waits for the model.
-            self.pose_thread = ThreadedVideoPoseInput(source, model_path, self.clock)
+            self.pose_thread = ThreadedVideoPoseInput(
+                source, model_path, self.clock, cpus=pose_cpus
+            )
             self._live_pose = self.pose_thread
         elif pose == "browser":
             self.browser_camera = browser_camera.BrowserCamera(
@@ -586,6 +589,11 @@ def main(argv: list[str] | None = None) -> int:
         help="--pose camera|video: capture and estimate inside each step instead of in the pose "
         "thread (a fresher pose, but a slow estimate makes the step late)",
     )  # fmt: skip
+    p.add_argument(
+        "--pose-cpus", choices=("none", "auto"), default="none",
+        help="--pose camera|video: 'auto' runs the pose thread and MediaPipe's threads on one "
+        "core and the loop on the others (measured no gain on 2 cores: README benchmarks)",
+    )  # fmt: skip
     p.add_argument("--log-level", default=None, help="debug | info | warning | error")
     args = p.parse_args(argv)
     from app.logs import configure
@@ -598,7 +606,7 @@ def main(argv: list[str] | None = None) -> int:
         db, args.robot, args.robot_url, args.performer_url, args.pose, args.video, args.camera,
         watchdog_s=args.watchdog, browser_max_age_s=args.browser_max_age,
         browser_period_s=args.browser_period, pose_model=get_settings().pose_model,
-        pose_in_step=args.pose_in_step,
+        pose_in_step=args.pose_in_step, pose_cpus=None if args.pose_cpus == "none" else "auto",
     )  # fmt: skip
     try:
         settings = get_settings()
