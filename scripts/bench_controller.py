@@ -11,7 +11,8 @@
     per step while the arm is away from home; "policy" is the transform's time);
 (d) the pose models and MediaPipe options on the same frames, interleaved frame by frame so
     that the machine's load falls on all alike: latency of each, and the distance of its
-    right wrist / elbow world positions from the Full model's (VIDEO mode, 640x480) in cm.
+    right wrist / elbow world positions from the Full model's (VIDEO mode, 640x480) in cm;
+    the models' distances also on a second photo (skimage's cameraman, arm in full view).
     Lite and Heavy are measured when their bundles are built (build_pose_model.py --model).
     MediaPipe 1.2.3 exposes no thread setting (BaseOptions holds only the model and the
     delegate), so the options measured are the running mode and the input size; the process
@@ -67,13 +68,23 @@ TARGET_FRAME_TO_COMMAND_MS = 25.0
 TARGET_JITTER_MS = 5.0
 
 
-def write_video(path: Path, frames: int = 60, fps: float = 20.0) -> Path:
+def write_video(path: Path, frames: int = 60, fps: float = 20.0, photo: str = "astronaut") -> Path:
+    """A slowly panned photo as an MJPG video: "astronaut" (upper body, right wrist at the
+    image edge) or "cameraman" (skimage's grayscale photo, the arm in full view)."""
     import cv2
-    from skimage.data import astronaut
+    from skimage import data
 
-    img = cv2.cvtColor(astronaut(), cv2.COLOR_RGB2BGR)
-    img = cv2.resize(img, (640, 480))
-    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (640, 480))
+    if photo == "astronaut":
+        img = cv2.cvtColor(data.astronaut(), cv2.COLOR_RGB2BGR)
+        img = cv2.resize(img, (640, 480))
+    elif photo == "cameraman":
+        # 480x480: stretched to 640x480, or padded to it, the detector finds no one in it.
+        img = cv2.resize(cv2.cvtColor(data.camera(), cv2.COLOR_GRAY2BGR), (480, 480))
+    else:
+        raise ValueError(f"photo must be astronaut or cameraman, not {photo!r}")
+    out = cv2.VideoWriter(
+        str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (img.shape[1], img.shape[0])
+    )
     for k in range(frames):
         # A slow pan, so the tracker sees motion rather than one frozen frame.
         shift = int(10 * np.sin(k / 6))
@@ -324,6 +335,12 @@ def main(argv: list[str] | None = None) -> int:
         variants["full_image_mode"] = {"path": full, "mode": "image"}
         variants["full_320x240"] = {"path": full, "size": (320, 240)}
         models = compare_models(frames, variants)
+        # The models' agreement on a second person, whose arm is in full view (the
+        # astronaut's right wrist is at the image edge, where models disagree most).
+        cam = read_frames(write_video(Path(tmp) / "cameraman.avi", photo="cameraman"))
+        cam = [cam[k % len(cam)] for k in range(args.frames)]
+        cameraman = compare_models(cam, {"full": variants["full"],
+                                         **{n: variants[n] for n in others}})  # fmt: skip
 
     load = os.getloadavg()
     print(f"steps per run {args.steps}, period {cfg.step_period * 1e3:.0f} ms, "
@@ -343,6 +360,11 @@ def main(argv: list[str] | None = None) -> int:
               f"{m['cpu_ms']['p50']:7.2f} "
               f"{m['found']:3d}/{m['frames']:<3d} {w['median']:8.2f}/{w['p95']:<8.2f} "
               f"{el['median']:8.2f}/{el['p95']:<8.2f}")  # fmt: skip
+    for name, m in cameraman.items():
+        if name != "full":
+            w, el = m["wrist_cm"], m["elbow_cm"]
+            print(f"{name + ' (cameraman)':28s} found {m['found']:3d}/{m['frames']:<3d} wrist cm "
+                  f"{w['median']:.2f}/{w['p95']:.2f}, elbow cm {el['median']:.2f}/{el['p95']:.2f}")  # fmt: skip
     for name, why in missing.items():
         print(f"{name:16s} not measured: {why}")
     print()
@@ -394,6 +416,12 @@ def main(argv: list[str] | None = None) -> int:
             for part in ("wrist", "elbow"):
                 rows.append(row(f"{part} distance from Full p95, {name}", m[f"{part}_cm"]["p95"],
                                 "cm", None, "Full's own positions on the same frames"))  # fmt: skip
+    for name, m in cameraman.items():
+        if name != "full":
+            for part in ("wrist", "elbow"):
+                rows.append(row(f"{part} distance from Full p95, {name} (cameraman photo)",
+                                m[f"{part}_cm"]["p95"], "cm", None,
+                                "Full's own positions on the same frames"))  # fmt: skip
     if args.json:
         args.json.write_text(
             json.dumps(
@@ -401,6 +429,7 @@ def main(argv: list[str] | None = None) -> int:
                     "results": results,
                     "verdict": verdict,
                     "models": models,
+                    "models_cameraman": cameraman,
                     "models_not_built": missing,
                     "lead_ms": leads,
                     "threads": threads,
