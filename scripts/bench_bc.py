@@ -69,29 +69,7 @@ def _episode_id(ep: Any) -> str:
     return f"{ep.folder}#{ep.index_in_file + 1}"
 
 
-def _matmul_work(
-    h: list[torch.Tensor],
-    w: list[torch.Tensor],
-    ht: list[torch.Tensor],
-    wt: list[torch.Tensor],
-    g: list[torch.Tensor],
-    z: list[torch.Tensor],
-    gw: list[torch.Tensor],
-    dh: list[torch.Tensor],
-    n: int,
-) -> None:
-    """n training steps' matmuls of one model: per layer z = h W, ∂W = hᵀ g and (but the first
-    layer) ∂h = g Wᵀ. Compiled with TorchScript so that it runs without the GIL and without
-    Python between the kernels, like the trainer."""
-    for _ in range(n):
-        for li in range(len(w)):
-            torch.mm(h[li], w[li], out=z[li])
-            torch.mm(ht[li], g[li], out=gw[li])
-            if li > 0:
-                torch.mm(g[li], wt[li], out=dh[li])
-
-
-def _kernel_work(
+def _step_work(
     h: list[torch.Tensor],
     w: list[torch.Tensor],
     ht: list[torch.Tensor],
@@ -104,22 +82,29 @@ def _kernel_work(
     sq: list[torch.Tensor],
     steps: list[torch.Tensor],
     n: int,
+    adam: bool,
 ) -> None:
-    """n training steps of one model with nothing but the two kernels no step can go without:
-    the matmuls of :func:`_matmul_work` and one fused Adam update of every weight (the
-    trainer's call, with its weight decay)."""
+    """n training steps' kernels of one model: per layer z = h W, ∂W = hᵀ g and (but the first
+    layer) ∂h = g Wᵀ; with ``adam`` also one fused Adam update of every weight (the trainer's
+    call, with its weight decay): the two kernels no step can go without. Compiled with
+    TorchScript so that it runs without the GIL and without Python between the kernels, like
+    the trainer."""
     for _ in range(n):
-        _matmul_work(h, w, ht, wt, g, z, gw, dh, 1)
-        torch._fused_adam_(
-            w, gw, avg, sq, [], steps, lr=1e-3, beta1=0.9, beta2=0.999, weight_decay=1e-3,
-            eps=1e-8, amsgrad=False, maximize=False,
-        )  # fmt: skip
+        for li in range(len(w)):
+            torch.mm(h[li], w[li], out=z[li])
+            torch.mm(ht[li], g[li], out=gw[li])
+            if li > 0:
+                torch.mm(g[li], wt[li], out=dh[li])
+        if adam:
+            torch._fused_adam_(
+                w, gw, avg, sq, [], steps, lr=1e-3, beta1=0.9, beta2=0.999, weight_decay=1e-3,
+                eps=1e-8, amsgrad=False, maximize=False,
+            )  # fmt: skip
 
 
 with warnings.catch_warnings():
     warnings.simplefilter("ignore", DeprecationWarning)
-    _MATMUL_WORK = torch.jit.script(_matmul_work)
-    _KERNEL_WORK = torch.jit.script(_kernel_work)
+    _STEP_WORK = torch.jit.script(_step_work)
 
 
 def step_flop(sizes: list[int], batch: int) -> float:
@@ -143,7 +128,7 @@ def matmul_rate(sizes: list[int], batch: int, threads: int, reps: int = 5) -> fl
 
 
 def kernel_step_seconds(sizes: list[int], batch: int, threads: int, reps: int = 5) -> float:
-    """Seconds per model step of matmuls + fused Adam alone (:func:`_kernel_work`), with
+    """Seconds per model step of matmuls + fused Adam alone (:func:`_step_work`), with
     ``threads`` threads all doing it at once: the best of ``reps`` rounds, per thread's step."""
     n = 300
     return _parallel_best(sizes, batch, threads, reps, n, with_adam=True) / n
@@ -174,6 +159,7 @@ def _parallel_best(
             [torch.empty(i, o) for i, o in pairs],
             [torch.empty(batch, i) for i, _ in pairs],
         )
+        adam: tuple[list[torch.Tensor], ...] = ([], [], [])
         if with_adam:
             adam = (
                 [torch.zeros_like(x) for x in w],
@@ -181,12 +167,8 @@ def _parallel_best(
                 [torch.tensor(0.0) for _ in w],
             )
 
-            def go(k: int) -> None:
-                _KERNEL_WORK(*args, *adam, k)
-        else:
-
-            def go(k: int) -> None:
-                _MATMUL_WORK(*args, k)
+        def go(k: int) -> None:
+            _STEP_WORK(*args, *adam, k, with_adam)
 
         go(30)
         for _ in range(reps):
