@@ -25,7 +25,7 @@ from app.bc.refine import (
     apply_reach_time_scale,
     reach_time_scale,
 )
-from app.controller.modes import make_mode
+from app.controller.modes import PolicyMode, make_mode
 from app.controller.screening import replay_policy
 from app.domain.robots import pepper as kin
 from app.domain.tasks import FISTBUMP
@@ -133,17 +133,37 @@ def test_bad_scales_are_refused():
     assert reach_time_scale({}) is None
 
 
+def _on_timeline(cmd: np.ndarray, timeline: np.ndarray) -> float:
+    """The largest joint distance (rad) from ``cmd`` to the nearest point of the polyline
+    through ``timeline``'s poses in order: 0 when ``cmd`` is one of them or lies between two
+    consecutive ones."""
+    best = np.inf
+    for a, b in zip(timeline[:-1], timeline[1:], strict=True):
+        d = b - a
+        nn = float(d @ d)
+        f = 0.0 if nn == 0.0 else float(np.clip((cmd - a) @ d / nn, 0.0, 1.0))
+        best = min(best, float(np.abs(a + f * d - cmd).max()))
+    return best
+
+
 @pytest.mark.slow
 def test_time_scaling_toward_a_planted_target_moves_rbf2(db, parent, streams, before):
     """Target: 60 % of the parent's own screened RBF-2 per participant. Calibrated on half the
     participants, the refined policy's RBF-2 moves down by at least half the planted change on
     the mean, and its held-out gap is smaller than the parent's.
 
-    What else moves, and why: the position and orientation RBFs (RBF-3 hold offset, RBF-4 hip
-    movement, RBF-5 fist orientation) come from the hold, which the time-scale plays back at
-    the policy's own pose, so their mean changes stay within 2 cm / 0.03 rad / 0.05 rad. The
-    timing RBFs do move: a slower reach arrives later, and when the policy's hold is shorter
-    than the extra steps its withdraw starts later too (RBF-6); they are not asserted."""
+    What the time-scale keeps, checked on every stream with the controller's BC mode: its μ are
+    the parent's (the state is the human's poses only); after the step the reach ends in, every
+    command is one of the parent's own poses or lies between two consecutive ones (the hold is
+    played back, never invented), and the lag the slowed reach built up is won back at 1/s steps per step,
+    so the run is on μ_t itself again within lag / (1/s - 1) steps.
+
+    What is not asserted, and why: the hold-based RBFs (RBF-3 hold offset, RBF-5 fist
+    orientation) average over the steps the segmentation calls the robot's hold, and a reach
+    slowed below the robot hand's still speed (1 cm per step) is partly segmented as hold, so
+    they can move with s (by 0.08 rad on the mean for RBF-5 with one machine's 20-epoch
+    parent, within 0.05 rad with another's); the timing RBFs move because a slower reach
+    arrives later."""
     policy = bc_jobs.load_model(db, parent)
     target = {w: None if v is None else PLANTED_FRACTION * v for w, v in before["RBF-2"].items()}
     calib, held = refinement.split_participants(list(target))
@@ -159,9 +179,33 @@ def test_time_scaling_toward_a_planted_target_moves_rbf2(db, parent, streams, be
     gap_before = refinement._gap(before["RBF-2"], target, held)
     gap_after = refinement._gap(after["RBF-2"], target, held)
     assert abs(gap_after) < abs(gap_before)
-    for rid, tol in (("RBF-3", 0.02), ("RBF-4", 0.03), ("RBF-5", 0.05)):
-        c, _ = _mean_change(before[rid], after[rid])
-        assert abs(c) < tol, (rid, c)
+
+    caught_up = 0
+    for e in streams:
+        obs = e.arrays["observation"]
+        window = policy.state_window()
+        mu = np.asarray([policy.act(window.push(pose)) for pose in obs], dtype=np.float64)
+        live = PolicyMode(refined)  # what the controller's bc mode runs
+        ts = ReachTimeScale(s, period_s=e.info.step_period)
+        timeline = np.vstack([kin.HOME_POSE, mu])
+        over_at = lag = None
+        for t, (pose, m) in enumerate(zip(obs, mu, strict=True)):
+            cmd = ts.step(m)
+            np.testing.assert_allclose(live.command(pose, None, None), cmd, rtol=0, atol=1e-12)
+            assert ts.tau <= t + 1  # never ahead of the policy
+            if not ts.reach_over:
+                continue
+            if over_at is None:
+                # This step's command was still the reach's (clamped to the slowed speed).
+                over_at, lag = t, (t + 1) - ts.tau
+                continue
+            assert _on_timeline(cmd, timeline[: t + 2]) < 1e-9, (e.label, t)
+            if ts.tau == t + 1:
+                np.testing.assert_array_equal(cmd, m)
+        if over_at is not None and over_at + np.ceil(lag / (1 / s - 1)) + 1 < len(mu):
+            assert ts.tau == len(mu), e.label
+            caught_up += 1
+    assert caught_up >= len(streams) // 2  # most streams have a reach that ends
 
 
 def test_a_reach_already_slower_than_the_target_is_not_slowed(db, parent, streams, before):
