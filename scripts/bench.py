@@ -6,6 +6,11 @@ measured in the same run; this script prints one table (figure, floor or baselin
 target, met, and the previous run's value from the bench-results.json it replaces, with that
 run's commit) and writes bench-results.json. ``--only PART`` reruns one part and keeps the
 others' figures.
+
+Each part records the commit and the CPU it ran on (model and vector units: the matmul rates
+and the pose model's latency depend on them far more than on anything else), and the table
+names both; a previous figure from another CPU is marked as such, since a timing is compared
+only with one from the same machine.
 """
 
 from __future__ import annotations
@@ -100,6 +105,28 @@ def _commit() -> str | None:
     return r.stdout.strip() + ("+changes" if dirty else "")
 
 
+def cpu_tag(cpuinfo: str | None = None) -> str:
+    """A short name for this machine's CPU: model, core count and the widest vector unit the
+    kernels can use (AMX, AVX-512, AVX2), e.g. ``AMD EPYC, 2 cores, AVX2``."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            cpuinfo = ""
+    model, flags = platform.processor() or "unknown CPU", set()
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "model name" and value.strip():
+            model = " ".join(value.split())
+        elif key.strip() == "flags":
+            flags = set(value.split())
+    units = [
+        u for f, u in (("amx_bf16", "AMX"), ("avx512f", "AVX-512"), ("avx2", "AVX2")) if f in flags
+    ]
+    cores = cpuinfo.count("processor\t:") or os.cpu_count() or 0
+    return ", ".join([model, f"{cores} cores", *(units[:1] or ["no AVX2"])])
+
+
 def _previous(path: Path) -> dict | None:
     """The last run's figures (bench-results.json is kept to compare across commits)."""
     try:
@@ -110,7 +137,9 @@ def _previous(path: Path) -> dict | None:
 
 def print_table(results: dict, previous: dict | None = None) -> None:
     before: dict[tuple[str, str], Any] = {}
+    before_cpu: dict[str, str | None] = {}
     for name, part in (previous or {}).get("parts", {}).items():
+        before_cpu[name] = (part.get("measured_at") or {}).get("cpu")
         for r in part.get("table") or []:
             before[(name, r["figure"])] = r.get("value")
     was = f"previous run ({(previous or {}).get('commit') or 'unknown commit'})"
@@ -118,8 +147,11 @@ def print_table(results: dict, previous: dict | None = None) -> None:
           f"| ratio | target | met | {was} |")  # fmt: skip
     print("|---|---|---|---|---|---|---|---|---|")
     for name, part in results["parts"].items():
-        at = (part.get("measured_at") or {}).get("commit") or results.get("commit")
-        label = f"{name} ({at})" if at else name
+        measured = part.get("measured_at") or {}
+        at = measured.get("commit") or results.get("commit")
+        cpu = measured.get("cpu")
+        label = f"{name} ({', '.join(x for x in (at, cpu) if x)})" if at or cpu else name
+        other_cpu = name in before_cpu and before_cpu[name] != cpu
         try:
             rows = part.get("table") or rows_of(name, part)
         except (KeyError, TypeError, ZeroDivisionError) as e:
@@ -131,6 +163,8 @@ def print_table(results: dict, previous: dict | None = None) -> None:
                 base = f"{_fmt(r['baseline'])} ({r.get('baseline_label', '')})"
             ratio = "" if r.get("ratio") is None else f"{r['ratio']:.2f}×"
             prev = _fmt(before.get((name, r["figure"])))
+            if prev and other_cpu:
+                prev += f" (other CPU: {before_cpu[name] or 'not recorded'})"
             print(f"| {label} | {r['figure']} | {_fmt(r['value'])} | {r.get('unit', '')} | {base} "
                   f"| {ratio} | {r.get('target', '')} | {_fmt(r.get('met'))} | {prev} |")  # fmt: skip
 
@@ -159,6 +193,7 @@ def main(argv: list[str] | None = None) -> int:
             "cpus": os.cpu_count(),
             "platform": platform.platform(),
             "python": platform.python_version(),
+            "cpu": cpu_tag(),
         },
         "parts": {},
     }
@@ -180,7 +215,11 @@ def main(argv: list[str] | None = None) -> int:
         results["parts"][name] = part = json.loads(out.read_text())
         part["table"] = rows_of(name, part)
         # A partial run keeps other parts' figures: each part says when and where it ran.
-        part["measured_at"] = {"commit": results["commit"], "when": results["when"]}
+        part["measured_at"] = {
+            "commit": results["commit"],
+            "when": results["when"],
+            "cpu": results["machine"]["cpu"],
+        }
         out.unlink()
         print()
     if previous is not None and args.only:  # a partial run keeps the other parts' figures
