@@ -94,6 +94,36 @@ def test_audit_chain_detects_an_edit(any_db):
     assert not ok and msg == "audit event 2: content does not match its hash"
 
 
+def test_appends_in_one_transaction_chain_on_each_other_and_a_rolled_back_one_is_gone(any_db):
+    """A transaction appends several events (its own and the ledger's rows event) chained on
+    the one before; one appended inside a savepoint that rolls back is not the head for the
+    next; and a transaction after another writer's append chains on that writer's event."""
+    other = Database(any_db.url)
+    try:
+        with any_db.write() as s:
+            a = audit.record(s, "tester", "did", "thing:a")
+            try:
+                with s.begin_nested():
+                    audit.record(s, "tester", "did", "thing:gone")
+                    raise RuntimeError("roll the savepoint back")
+            except RuntimeError:
+                pass
+            c = audit.record(s, "tester", "did", "thing:c")
+            assert c.prev_hash == a.hash
+        with other.write() as s:
+            d = audit.record(s, "someone else", "did", "thing:d")
+        with any_db.write() as s:
+            e = audit.record(s, "tester", "did", "thing:e")
+            assert e.prev_hash == d.hash
+        with any_db.read() as s:
+            ok, msg = audit.verify_chain(s)
+            targets = list(s.scalars(select(AuditEvent.target).order_by(AuditEvent.id)))
+        assert ok, msg
+        assert "thing:gone" not in targets and targets[-2:] == ["thing:d", "thing:e"]
+    finally:
+        other.dispose()
+
+
 def test_step_arrays_with_a_missing_value_read_as_absent(any_db):
     """A step recorded with no pose (JSON null) makes the episode's observation absent, on
     both backends, while the other arrays still load."""
