@@ -199,3 +199,69 @@ def test_recorded_diversion_runs_are_checked_within_the_run(controller, imported
     page = client_for(imported_db).get(f"/studies/{src.study_id}/results")
     assert page.status_code == 200
     assert "Within each recorded diversion run" in page.text
+
+
+@pytest.mark.slow
+def test_state_and_estop_answer_while_an_episode_start_waits_for_the_database(
+    imported_db, monkeypatch
+):
+    """Starting an episode writes its row, which waits for SQLite's write lock while other
+    writers hold it (a lab day's tablets: the load test saw /state time out behind it). The
+    start waits; /state and the e-stop's halt do not wait with it, and the episode then starts
+    and records as usual. (The timeouts below only keep a regression from hanging the run.)"""
+    import threading
+
+    from app.controller import service
+    from app.controller.service import Controller, EpisodeRequest
+    from tests.test_loop import wait_for
+
+    replay, trial = _woz_and_trial(imported_db)
+    c = Controller(imported_db)
+    held, release, writing = threading.Event(), threading.Event(), threading.Event()
+    start_row = service.EpisodeRecorder.start
+
+    def start_and_say_so(self):
+        writing.set()  # the start has done its reads and now writes the episode row
+        return start_row(self)
+
+    monkeypatch.setattr(service.EpisodeRecorder, "start", start_and_say_so)
+
+    def writer() -> None:
+        with imported_db.write():
+            held.set()
+            release.wait(60)
+
+    started: dict[str, int] = {}
+    req = EpisodeRequest(trial_id=trial, mode="wizard_of_oz", study_id=3,
+                         replay_episode_id=replay, steps=5)  # fmt: skip
+    w = threading.Thread(target=writer)
+    starter = threading.Thread(target=lambda: started.update(id=c.start_episode(req)))
+    try:
+        w.start()
+        assert held.wait(30)
+        starter.start()
+        assert writing.wait(30)
+        answered: dict[str, object] = {}
+        asker = threading.Thread(target=lambda: answered.update(state=c.state()))
+        asker.start()
+        asker.join(30)
+        assert not release.is_set() and starter.is_alive()  # the start still waits
+        assert not asker.is_alive(), "/state waited for the episode start's database write"
+        state = answered["state"]
+        assert isinstance(state, dict) and state["running"] is False and state["joints"]
+        stopper = threading.Thread(target=c.estop)
+        stopper.start()
+        stopper.join(30)
+        assert not stopper.is_alive(), "the e-stop waited for the episode start's database write"
+        assert c.state()["estop"] and starter.is_alive()
+        c.release()  # the e-stop was the test's; the episode below runs un-stopped
+        release.set()
+        starter.join(30)
+        assert not starter.is_alive() and started["id"] > 0
+        wait_for(lambda: not c.running, timeout=30)
+    finally:
+        release.set()
+        w.join(30)
+        c.close()
+    with imported_db.read() as s:
+        assert s.scalar(select(func.count(Step.id)).where(Step.episode_id == started["id"])) == 5

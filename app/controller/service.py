@@ -156,7 +156,12 @@ class Controller:
         self.loop = ControlLoop(self.puppet, None, None, self.clock, LoopConfig())
         self.leftover = leftover_incomplete(db)
         self._thread: threading.Thread | None = None
+        # _lock: the robot between episodes, and the moment the loop thread starts; held only
+        # for robot calls, never across database I/O. _start_lock: one episode start at a
+        # time, across its database reads and the episode row's write, which can wait seconds
+        # for SQLite's write lock on a busy lab day (a /state asked meanwhile must not).
         self._lock = threading.Lock()
+        self._start_lock = threading.Lock()
         self.last_error: str | None = None
         self.last_episode: dict[str, Any] | None = None
         # Each recorded normal episode's prior entry, computed once (app.controller.diversion_prior).
@@ -189,7 +194,7 @@ class Controller:
             validate_mode(req.mode)
         except ValueError as exc:
             raise HTTPException(422, str(exc)) from None
-        with self._lock:
+        with self._start_lock:
             if self.running:
                 raise HTTPException(409, "an episode is running")
             if self.loop.estopped:
@@ -219,10 +224,11 @@ class Controller:
                 episode_id = recorder.start()
             except Exception as exc:
                 raise HTTPException(404, str(exc)) from None
-            self._thread = threading.Thread(
-                target=self._run, args=(mode, recorder, episode_id), daemon=True, name="loop"
-            )
-            self._thread.start()
+            with self._lock:
+                self._thread = threading.Thread(
+                    target=self._run, args=(mode, recorder, episode_id), daemon=True, name="loop"
+                )
+                self._thread.start()
             return episode_id
 
     def _pose_flag(self, req: EpisodeRequest) -> str:
@@ -314,7 +320,8 @@ class Controller:
         if not self.running:
             # No loop step will come: halt from here (the loop thread is not using the robot).
             with self._lock:
-                self.loop.halt()
+                if not self.running:
+                    self.loop.halt()
 
     def release(self) -> None:
         self.loop.release_estop()
@@ -353,12 +360,14 @@ class Controller:
         if not self.running:
             # The loop thread is not using the robot: report the pose measured now, and its
             # battery and joint temperatures (read at most every HEALTH_PERIOD_S; between
-            # episodes only, so a slow answer can never cost the loop a step).
+            # episodes only, so a slow answer can never cost the loop a step). Checked again
+            # under the lock the loop thread starts under: it cannot start meanwhile.
             with self._lock:
-                s["joints"] = self.puppet.observe().joints.tolist()
-                now = self.clock.now()
-                if self._health is None or now - self._health[0] >= HEALTH_PERIOD_S:
-                    self._health = (now, self.puppet.health())
+                if not self.running:
+                    s["joints"] = self.puppet.observe().joints.tolist()
+                    now = self.clock.now()
+                    if self._health is None or now - self._health[0] >= HEALTH_PERIOD_S:
+                        self._health = (now, self.puppet.health())
         s["robot_health"] = None if self._health is None else self._health[1]
         return s
 
