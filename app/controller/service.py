@@ -49,6 +49,7 @@ import json
 import logging
 import threading
 import traceback
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -317,11 +318,17 @@ class Controller:
     def estop(self) -> None:
         log.warning("e-stop")
         self.loop.estop()
-        if not self.running:
-            # No loop step will come: halt from here (the loop thread is not using the robot).
-            with self._lock:
-                if not self.running:
-                    self.loop.halt()
+        # No loop step will come: halt from here (the loop thread is not using the robot).
+        self._while_idle(self.loop.halt)
+
+    def _while_idle(self, use_robot: Callable[[], None]) -> None:
+        """Run ``use_robot`` if no episode runs, under the lock the loop thread starts under,
+        so that none can start meanwhile (and never behind an episode start's database I/O)."""
+        if self.running:
+            return
+        with self._lock:
+            if not self.running:
+                use_robot()
 
     def release(self) -> None:
         self.loop.release_estop()
@@ -357,17 +364,17 @@ class Controller:
             health="error" if self.last_error else ("estop" if s.get("estop") else "ok"),
             last_error=self.last_error,
         )
-        if not self.running:
+
+        def read_robot() -> None:
             # The loop thread is not using the robot: report the pose measured now, and its
             # battery and joint temperatures (read at most every HEALTH_PERIOD_S; between
-            # episodes only, so a slow answer can never cost the loop a step). Checked again
-            # under the lock the loop thread starts under: it cannot start meanwhile.
-            with self._lock:
-                if not self.running:
-                    s["joints"] = self.puppet.observe().joints.tolist()
-                    now = self.clock.now()
-                    if self._health is None or now - self._health[0] >= HEALTH_PERIOD_S:
-                        self._health = (now, self.puppet.health())
+            # episodes only, so a slow answer can never cost the loop a step).
+            s["joints"] = self.puppet.observe().joints.tolist()
+            now = self.clock.now()
+            if self._health is None or now - self._health[0] >= HEALTH_PERIOD_S:
+                self._health = (now, self.puppet.health())
+
+        self._while_idle(read_robot)
         s["robot_health"] = None if self._health is None else self._health[1]
         return s
 
