@@ -546,6 +546,11 @@ def test_the_loop_never_waits_for_the_pose_thread(pose_model, person_video):  # 
                 assert t["age"] >= 0 and t["frame_to_command"] >= t["age"]
             else:
                 assert "frame_to_command" not in r["timings"]
+        # Closed while the thread waits in a grab: the grab ends with the capture's release,
+        # and no estimate runs after it (the model was once closed under a running estimate).
+        n = pose.estimates
+        pose.close()
+        assert not pose._thread.is_alive() and pose.estimates == n
     finally:
         pose.close()
 

@@ -439,15 +439,22 @@ class ThreadedVideoPoseInput(LatestPoseInput):
             self._pin_new_threads(before)
         except Exception as e:  # noqa: BLE001 - raised again in __init__
             self.error = e
+            if hasattr(self, "estimator"):
+                self.estimator.close()
             return
         finally:
             ready.set()
-        while not self._stop_event.is_set():
-            try:
-                self._one()
-            except Exception as e:  # noqa: BLE001 - the thread must outlive a bad frame
-                self.error = e
-                self._stop_event.wait(self.period_s)
+        try:
+            while not self._stop_event.is_set():
+                try:
+                    self._one()
+                except Exception as e:  # noqa: BLE001 - the thread must outlive a bad frame
+                    self.error = e
+                    self._stop_event.wait(self.period_s)
+        finally:
+            # The thread that estimates closes the model: closing it from close() while an
+            # estimate still ran (a grab that outlasted close's wait) crashed the process.
+            self.estimator.close()
 
     def _one(self) -> None:
         target = self.next_capture_time(self.clock.now())
@@ -475,6 +482,8 @@ class ThreadedVideoPoseInput(LatestPoseInput):
             if not self._grab():
                 return
             t_grab = self.clock.now()
+        if self._stop_event.is_set():
+            return  # closing: no estimate after a grab that outlasted the wait
         c0 = time.perf_counter()
         ok, bgr = self.cap.retrieve()
         if not ok or bgr is None:
@@ -495,11 +504,11 @@ class ThreadedVideoPoseInput(LatestPoseInput):
 
     def close(self) -> None:
         self._stop_event.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=5)
+        self._thread.join(timeout=5)
+        # A thread still waiting in a grab (a camera that stopped sending) is released from it
+        # here; it then stops and closes the model itself.
         self.cap.release()
-        if hasattr(self, "estimator"):
-            self.estimator.close()
+        self._thread.join(timeout=5)
 
 
 class PerformerInput(abc.ABC):
