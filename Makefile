@@ -27,12 +27,17 @@ $(VENV)/.dev: $(VENV)/.run
 setup: $(VENV)/.run
 setup-dev: $(VENV)/.dev
 
+# `make run HOST=0.0.0.0` serves the lab network (the tablet link then carries this machine's
+# LAN address, printed at start; APP_PUBLIC_URL names another); PORT=N another port. Only
+# values given on the command line count: a HOST or PORT in the environment is left alone.
+RUN_OPTS := $(if $(filter command line,$(origin HOST)),--host $(HOST)) $(if $(filter command line,$(origin PORT)),--port $(PORT))
+RUN_ENV := $(if $(filter command line,$(origin PORT)),APP_PORT=$(PORT))
 run: setup
 	$(PY) -m app migrate
-	$(PY) -m app load-demo
+	$(RUN_ENV) $(PY) -m app load-demo
 	# The controller runs as its own process beside the server (a crash of one leaves the
 	# other up); it stops when the server stops.
-	$(PY) -m app controller & ctl=$$!; trap 'kill $$ctl 2>/dev/null' EXIT INT TERM; $(PY) -m app serve
+	$(RUN_ENV) $(PY) -m app controller & ctl=$$!; trap 'kill $$ctl 2>/dev/null' EXIT INT TERM; $(PY) -m app serve $(RUN_OPTS)
 
 controller: setup
 	$(PY) -m app controller

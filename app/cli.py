@@ -466,7 +466,7 @@ def _demo_admin(db) -> None:
         "First run: an admin account was created.",
         "  user:     admin",
         f"  password: {password}",
-        f"Log in at {s.public_url}/login and change it (Account page).",
+        f"Log in at {s.web_url}/login and change it (Account page).",
     ]
     _write_first_run(path, "\n".join(body) + "\n")
     print(first_run_box([*body, f"(also in {path}, readable by you only; delete it after)"]))
@@ -523,8 +523,68 @@ class QuietPolling(logging.Filter):
         return not any(p.match(path) for p in QUIET_PATHS)
 
 
-def _serve_banner(web: str, controller: str, first_run: Path | None) -> str:
-    lines = [f"web app:    {web}", f"controller: {controller} (live view: {web}/controller)"]
+# Where a connected UDP socket's source address is read from. connect() on a datagram socket
+# sends nothing: it only picks the route (and so this machine's address on that network). One
+# per private range, for a lab network with no default route.
+_ROUTE_PROBES = ("10.254.254.254", "172.31.254.254", "192.168.254.254")
+
+
+def lan_address() -> str:
+    """This machine's IPv4 address on the lab network, found without network access; the host
+    name when no route or interface address says (a tablet may resolve it)."""
+    import ipaddress
+    import socket
+
+    def usable(addr: str) -> bool:
+        ip = ipaddress.ip_address(addr)
+        return not (ip.is_loopback or ip.is_unspecified or ip.is_link_local)
+
+    for probe in _ROUTE_PROBES:
+        try:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+                sock.connect((probe, 9))
+                addr = str(sock.getsockname()[0])
+        except OSError:
+            continue
+        if usable(addr):
+            return addr
+    name = socket.gethostname()
+    try:
+        infos = socket.getaddrinfo(name, None, socket.AF_INET, socket.SOCK_DGRAM)
+    except OSError:
+        infos = []
+    return next((str(i[4][0]) for i in infos if usable(str(i[4][0]))), name)
+
+
+def tablet_address(host: str, port: int, public_url: str) -> tuple[str, str]:
+    """The address a tablet should open, and what serve says about it: APP_PUBLIC_URL when set,
+    this machine's LAN address when serving every interface, else the address served on."""
+    from app.config import WILDCARD_HOSTS, is_loopback_url, url_host
+
+    if public_url:
+        return public_url, "APP_PUBLIC_URL; the tablet links and QR codes use it"
+    if host in WILDCARD_HOSTS:
+        url = f"http://{url_host(lan_address())}:{port}"
+        return (
+            url,
+            "this machine on the lab network; if a tablet cannot open it, set APP_PUBLIC_URL",
+        )
+    url = f"http://{url_host(host)}:{port}"
+    if is_loopback_url(url):
+        return url, (
+            "loopback only: a tablet on another device cannot open it; serve on the lab network "
+            "with make run HOST=0.0.0.0 (README: Running a study in your lab)"
+        )
+    return url, "the tablet links and QR codes use the address the experimenter's browser opened"
+
+
+def _serve_banner(
+    web: str, controller: str, first_run: Path | None, tablet: tuple[str, str] | None = None
+) -> str:
+    lines = [f"web app:    {web}"]
+    if tablet is not None:
+        lines += [f"tablet:     {tablet[0]}", f"            ({tablet[1]})"]
+    lines.append(f"controller: {controller} (live view: {web}/controller)")
     if first_run is not None:
         lines.append(f"first run: the admin password is in {first_run}")
     return first_run_box(lines)
@@ -535,12 +595,21 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     import uvicorn
 
+    from app.config import WILDCARD_HOSTS, check_public_url, url_host
+
     s = get_settings()
     proxies = [p.strip() for p in s.trusted_proxies.split(",") if p.strip()]
     host, port = args.host or s.host, args.port or s.port
+    tablet = tablet_address(host, port, s.public_url)
+    if host in WILDCARD_HOSTS and not s.public_url:
+        # The experimenter's browser on this machine opens 127.0.0.1; the tablet link must
+        # carry the address the lab network reaches, so it is the one printed.
+        s.public_url = check_public_url(tablet[0])
+    # 0.0.0.0 is not an address a browser should open: this machine's own browser uses loopback.
+    web = f"http://{'127.0.0.1' if host in WILDCARD_HOSTS else url_host(host)}:{port}"
     first_run = s.data_dir / FIRST_RUN_FILE
     banner = _serve_banner(
-        f"http://{host}:{port}", s.controller_url, first_run if first_run.is_file() else None
+        web, s.controller_url, first_run if first_run.is_file() else None, tablet
     )
     print(banner, flush=True)
 
@@ -760,5 +829,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValidationError as e:
         # Bad settings (APP_* variables): one line, not a traceback.
         err = e.errors()[0]
-        print(f"error: settings: {err.get('loc')}: {err.get('msg')}", file=sys.stderr)
+        msg = str(err.get("msg", "")).removeprefix("Value error, ")
+        field = "_".join(str(x) for x in err.get("loc", ())).upper()
+        if field and f"APP_{field}" not in msg:
+            msg = f"APP_{field}: {msg}"
+        print(f"error: settings: {msg}", file=sys.stderr)
         return 2

@@ -5,14 +5,16 @@ Every field here is documented in README.md's configuration table; a test fails 
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import os
 import secrets
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal
+from urllib.parse import urlsplit
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -49,6 +51,62 @@ def load_or_create_secret(data_dir: Path) -> str:
     if len(text.encode()) < MIN_SECRET_BYTES:
         raise ValueError(f"{path}: the secret is shorter than {MIN_SECRET_BYTES} bytes")
     return text
+
+
+# Addresses that mean "every interface" to a server socket, never one a browser can open.
+WILDCARD_HOSTS = frozenset({"0.0.0.0", "::", "[::]", ""})
+
+
+def url_host(host: str) -> str:
+    """HOST as it goes into a URL: an IPv6 address in brackets."""
+    return f"[{host}]" if ":" in host and not host.startswith("[") else host
+
+
+def check_public_url(value: str) -> str:
+    """APP_PUBLIC_URL as http(s)://HOST[:PORT] without a trailing slash; empty stays empty.
+
+    A path would make every tablet link point outside the app's routes, which are at the root.
+    """
+    value = value.strip()
+    if not value:
+        return ""
+    why = (
+        f"APP_PUBLIC_URL must be http://HOST[:PORT] or https://HOST[:PORT] with no path, "
+        f"query or user, not {value!r}"
+    )
+    try:
+        parts = urlsplit(value)
+        port = parts.port  # ValueError when it is not a number in 0..65535
+    except ValueError:
+        raise ValueError(why) from None
+    if (
+        parts.scheme not in ("http", "https")
+        or not parts.hostname
+        or parts.path not in ("", "/")
+        or parts.query
+        or parts.fragment
+        or "@" in parts.netloc
+        or port == 0
+    ):
+        raise ValueError(why)
+    if parts.hostname in WILDCARD_HOSTS:
+        raise ValueError(
+            f"APP_PUBLIC_URL names {parts.hostname}, where a server listens, not an address a "
+            "tablet can open: give this machine's address on the lab network"
+        )
+    return f"{parts.scheme}://{parts.netloc}"
+
+
+def is_loopback_url(url: str) -> bool:
+    """The link names this machine's loopback interface (127.x, ::1, localhost): a tablet, a
+    separate device, would reach itself there, not this server."""
+    host = (urlsplit(url).hostname or "").rstrip(".").lower()
+    if host == "localhost" or host.endswith(".localhost"):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def default_training_jobs() -> int:
@@ -98,8 +156,12 @@ class Settings(BaseSettings):
         "http://127.0.0.1:8001", description="the controller process the session runner drives"
     )
     public_url: str = Field(
-        "http://127.0.0.1:8000",
-        description="the web app's address as a browser reaches it (the controller links to it)",
+        "",
+        description=(
+            "the web app's address as a tablet on the lab network reaches it: the tablet link and "
+            "its QR code use it (and the controller links to it); http(s)://HOST[:PORT], no path. "
+            "Unset: the address the experimenter's browser used"
+        ),
     )
     session_idle_minutes: float = Field(
         120, gt=0, description="a login session ends after this long without a request"
@@ -120,6 +182,20 @@ class Settings(BaseSettings):
             "build/pose_landmarker_<name>.task, built by scripts/build_pose_model.py --model NAME"
         ),
     )
+
+    @field_validator("public_url")
+    @classmethod
+    def _public_url(cls, value: str) -> str:
+        return check_public_url(value)
+
+    @property
+    def web_url(self) -> str:
+        """The web app's address for links built outside a request (the controller's pages,
+        the first-run box): APP_PUBLIC_URL, else where `serve` listens on this machine."""
+        if self.public_url:
+            return self.public_url
+        host = "127.0.0.1" if self.host in WILDCARD_HOSTS else self.host
+        return f"http://{url_host(host)}:{self.port}"
 
     @model_validator(mode="after")
     def _refuse_dev_defaults(self) -> Settings:

@@ -626,7 +626,7 @@ def main(argv: list[str] | None = None) -> int:
     )  # fmt: skip
     try:
         settings = get_settings()
-        app = create_app(controller, settings.secret_key, settings.public_url)
+        app = create_app(controller, settings.secret_key, settings.web_url)
         uvicorn.run(app, host=args.host, port=args.port, log_level="warning")
     finally:
         controller.close()

@@ -24,10 +24,10 @@ from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.routing import APIRoute
 from pydantic import BaseModel, Field
 
+from app.config import is_loopback_url
 from app.services import access, runner
 from app.services import tablet as tablets
 from app.services.errors import NotFound
-from app.services.ratings import LIKERT_ANCHORS
 from app.storage.models import utcnow
 from app.web.deps import DbDep, UserDep
 from app.web.errors import ErrorOut
@@ -122,10 +122,10 @@ class TabletAnswerOut(BaseModel):
 
 @router.get("/t/{token}", response_class=HTMLResponse, include_in_schema=False)
 def tablet_page(request: Request, token: str, db: DbDep) -> HTMLResponse:
-    tablets.tablet_session(db, token)
-    return templates.TemplateResponse(
-        request, "tablet.html", {"token": token, "anchors": LIKERT_ANCHORS, "question": QUESTION}
-    )
+    # Rendered with the study's own question and labels: the page shows them before its
+    # first poll, and a participant's browser may keep it.
+    text = tablets.rating_text(db, tablets.tablet_session(db, token))
+    return templates.TemplateResponse(request, "tablet.html", {"token": token, **text})
 
 
 @router.get(
@@ -181,12 +181,16 @@ class TabletPairing(BaseModel):
     url: str = Field(description="the link the tablet opens")
     token: str
     qr_svg: str = Field(description="the link as a QR code (SVG)")
+    loopback: bool = Field(
+        False, description="the link names this machine's loopback address: no tablet can open it"
+    )
 
 
 class TabletStatus(BaseModel):
     paired: bool = Field(description="a live tablet link exists for this session")
     url: str | None = Field(None, description="the live link (None: unpaired, or not showable)")
     qr_svg: str | None = None
+    loopback: bool = Field(False, description="the live link names a loopback address")
     last_seen_at: str | None = Field(None, description="the tablet's last poll (UTC)")
     seen_ago_s: float | None = Field(None, description="seconds since that poll")
     connected: bool = Field(False, description="it polled within the last few seconds")
@@ -225,7 +229,7 @@ def pair_tablet(request: Request, session_id: int, db: DbDep, user: UserDep) -> 
     access.require_session(db, user, session_id, "experimenter")
     token = tablets.pair_tablet(db, session_id, user.username, _secret(request))
     url = _link(request, token)
-    return {"url": url, "token": token, "qr_svg": _qr_svg(url)}
+    return {"url": url, "token": token, "qr_svg": _qr_svg(url), "loopback": is_loopback_url(url)}
 
 
 def _secret(request: Request) -> str:
@@ -233,7 +237,10 @@ def _secret(request: Request) -> str:
 
 
 def _link(request: Request, token: str) -> str:
-    return str(request.base_url).rstrip("/") + f"/t/{token}"
+    """The tablet's link: on APP_PUBLIC_URL when set (the address the lab network reaches this
+    server at), else on the address the experimenter's browser used."""
+    base = request.app.state.settings.public_url or str(request.base_url).rstrip("/")
+    return f"{base}/t/{token}"
 
 
 def _ago(seconds: float) -> str:
@@ -271,6 +278,7 @@ def tablet_status(request: Request, session_id: int, db: DbDep, user: UserDep) -
         "paired": True,
         "url": url,
         "qr_svg": _qr_svg(url) if url else None,
+        "loopback": is_loopback_url(url) if url else False,
         "last_seen_at": seen.isoformat() if seen else None,
         "seen_ago_s": round(ago, 1) if ago is not None else None,
         "connected": connected,
