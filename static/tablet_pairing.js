@@ -1,6 +1,7 @@
 // The session page's tablet block: the live link and its QR code (shown again after a reload:
 // the server rebuilds the link from its secret key), and an indicator fed by the tablet's polls
-// ("tablet connected", "last seen N s ago", "answered N s ago").
+// ("tablet connected", "last seen N s ago", "answered N s ago"). A link on a loopback address
+// (the server answers only this machine) gets a warning: no tablet could open it.
 (() => {
   const box = document.getElementById('tablet');
   const sid = box.dataset.session;
@@ -14,7 +15,13 @@
     if (!r.ok) throw new Error(data.detail || r.statusText);
     return data;
   }
-  function showLink(url, qr) {
+  const loopbackNote = document.createElement('p');
+  loopbackNote.id = 'tablet-loopback'; loopbackNote.className = 'note'; loopbackNote.hidden = true;
+  loopbackNote.setAttribute('role', 'alert');
+  loopbackNote.textContent = 'A tablet on another device cannot open this link; serve on the lab '
+    + 'network (see README: Running a study in your lab)';
+  $('tablet-link').after(loopbackNote);
+  function showLink(url, qr, loopback) {
     if (url === shown) return;
     shown = url;
     const link = $('tablet-link');
@@ -24,6 +31,7 @@
       a.id = 'tablet-url'; a.href = url; a.textContent = url;
       link.appendChild(a);
     }
+    loopbackNote.hidden = !(url && loopback);
     $('qr').innerHTML = qr || '';
   }
   function fail(e) {
@@ -35,12 +43,12 @@
       const st = await call('GET', `/api/sessions/${sid}/tablet`);
       $('tablet-indicator').textContent = st.indicator;
       $('tablet-indicator').dataset.connected = String(!!st.connected);
-      showLink(st.url, st.qr_svg);
+      showLink(st.url, st.qr_svg, st.loopback);
     } catch (e) { $('tablet-indicator').textContent = `tablet status unavailable: ${e.message || e}`; }
   }
   $('pair').addEventListener('click', async () => {
     if (shown && !confirm('Pair again? The tablet using the current link is cut off and must open the new one.')) return;
-    try { const p = await call('POST', `/api/sessions/${sid}/tablet`); showLink(p.url, p.qr_svg); status(); }
+    try { const p = await call('POST', `/api/sessions/${sid}/tablet`); showLink(p.url, p.qr_svg, p.loopback); status(); }
     catch (e) { fail(e); }
   });
   $('unpair').addEventListener('click', async () => {
