@@ -53,6 +53,7 @@ from types import MappingProxyType
 from typing import Any, Literal, cast
 
 from app.domain.counterbalance import STREAM_FACTORS, STREAM_MODES, mode_order_for, order_indices
+from app.domain.design import rating_instruction
 from app.domain.diversion import DIVERSIONS
 from app.domain.published import (
     BASELINE_CODE_TO_CONDITION,
@@ -97,7 +98,6 @@ ActionKind = Literal[
 ]
 
 _GREET = "Greet the robot as you naturally would."
-_RATE = "Afterwards, rate how well the robot performed (1 very poor ... 5 excellent)."
 _BLIND = "Do not tell the participant which {what} is running."
 _CONTROLLER_MODE = {
     "natural": "wizard_of_oz",
@@ -299,6 +299,7 @@ def _hbf_sections(
 
 def _rbf_sections(config: StudyConfig, task: Task, participant_index: int) -> list[PlannedSection]:
     blocks = _rbf_blocks(config, participant_index)
+    part = f"{_GREET} {rating_instruction(config)}"
     sections: list[PlannedSection] = []
     for block, (rbf_id, modes) in enumerate(blocks, start=1):
         rbf = task.feature(rbf_id)
@@ -317,7 +318,7 @@ def _rbf_sections(config: StudyConfig, task: Task, participant_index: int) -> li
                 f"{what}. " + _BLIND.format(what="mode")
             )
             pos = len(sections) + 1
-            trial = _trial(pos, 1, f"{mode}:{rbf.id}", block, exp, f"{_GREET} {_RATE}")
+            trial = _trial(pos, 1, f"{mode}:{rbf.id}", block, exp, part)
             sections.append(PlannedSection(pos, trial.condition, block, (trial,)))
     return sections
 
@@ -336,13 +337,14 @@ def _evaluation_sections(
         conditions = [BASELINE_CODE_TO_CONDITION[c] for c in order]
     else:
         conditions = [EVALUATION_CONDITIONS[c] for c in order]
+    part = f"{_GREET} {rating_instruction(config)}"
     sections = []
     for pos, cond in enumerate(conditions, start=1):
         exp = f"Section {pos} of {len(conditions)}: {what[cond]}. " + _BLIND.format(what="policy")
         n = config.evaluation_trials
         trials = tuple(
             _trial(pos, i, cond, None, exp if n == 1 else f"{exp} Trial {i} of {n}.",
-                   f"{_GREET} {_RATE}")
+                   part)
             for i in range(1, n + 1)
         )  # fmt: skip
         brk = break_seconds > 0 and pos < len(conditions)

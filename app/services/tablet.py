@@ -231,6 +231,12 @@ def _rating_text(s: Session, session_id: int) -> dict[str, Any]:
     return {"question": cfg.rating_question, "anchors": cfg.anchors_by_value()}
 
 
+def rating_text(db: Database, session_id: int) -> dict[str, Any]:
+    """The study's rating question and anchors, for the tablet page's first render."""
+    with db.read() as s:
+        return _rating_text(s, session_id)
+
+
 def _answered_in(s: Session, session_id: int) -> list[str]:
     items = s.scalars(
         select(Rating.item).where(Rating.session_id == session_id, Rating.episode_id.is_(None))

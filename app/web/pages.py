@@ -11,6 +11,7 @@ from fastapi.templating import Jinja2Templates
 from markupsafe import Markup
 
 from app.config import ROOT
+from app.domain.design import design_view
 from app.domain.tasks import get_task
 from app.domain.timing import DESCRIPTIONS as TIMING_DESCRIPTIONS
 from app.domain.timing import timing_summary
@@ -178,6 +179,7 @@ def study_page(
             "choices": choices,
             "states": EPISODE_STATES,
             "overview": overview,
+            "design": design_view(st.kind, st.config),
             "outcomes": _with_charts(outcomes_summary(s, study_id)),
             "csrf": request.state.user.csrf,
         },

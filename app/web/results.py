@@ -8,9 +8,11 @@ from fastapi import APIRouter, Depends, HTTPException, Query, Request
 from fastapi.responses import HTMLResponse
 from markupsafe import Markup
 
+from app.domain.design import design_view
 from app.services import access
 from app.services.analyses import POLICIES, AnalysisSettings, study_results
 from app.storage.db import Database
+from app.storage.models import Study
 from app.web.deps import DbDep, UserDep
 from app.web.errors import INVALID, NOT_FOUND
 from app.web.pages import templates
@@ -138,8 +140,17 @@ def results_page(
 ) -> HTMLResponse:
     access.require(db, user, study_id, "viewer")
     r = _results(db, study_id, settings)
+    with db.read() as s:
+        st = s.get(Study, study_id)
+        design = design_view(st.kind, st.config) if st is not None else None
     return templates.TemplateResponse(
         request,
         "results.html",
-        {"r": r, "charts": charts_for(r), "policies": POLICIES, "query": request.url.query},
+        {
+            "r": r,
+            "charts": charts_for(r),
+            "policies": POLICIES,
+            "query": request.url.query,
+            "design": design,
+        },
     )
