@@ -401,10 +401,20 @@ def start_controller(database_url: str, *options: str, procs: list | None = None
 
 
 @contextlib.contextmanager
-def start_server(database_url: str, controller_url: str, data_dir: Path, **env: str):
+def start_server(
+    database_url: str,
+    controller_url: str,
+    data_dir: Path,
+    *,
+    host: str = "127.0.0.1",
+    port: int | None = None,
+    **env: str,
+):
     """``python -m app serve`` on a free loopback port (its base URL); its output goes to
-    ``var/test-logs/<test>-server.log``, which a failed test's report names and ends with."""
-    port = _free_port()
+    ``var/test-logs/<test>-server.log``, which a failed test's report names and ends with.
+    ``host``: another address of this machine (127.0.0.2 stands in for a lab network);
+    ``port``: one chosen before (for an APP_PUBLIC_URL that names it)."""
+    port = port or _free_port()
     env = {
         **os.environ,
         "APP_DATABASE_URL": database_url,
@@ -416,10 +426,10 @@ def start_server(database_url: str, controller_url: str, data_dir: Path, **env: 
     log = test_logs.log_file("server")
     with log.open("w") as out:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "app", "serve", "--port", str(port)],
+            [sys.executable, "-m", "app", "serve", "--host", host, "--port", str(port)],
             cwd=ROOT, env=env, stdout=out, stderr=subprocess.STDOUT,
         )  # fmt: skip
-    base = f"http://127.0.0.1:{port}"
+    base = f"http://{host}:{port}"
     wait_until_serving(proc, base + "/login", log)
     try:
         yield base
