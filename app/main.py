@@ -21,6 +21,8 @@ from app.services import archive
 from app.storage.db import Database
 from app.web import account, admin, api, auth, bc, errors, pages, results, runner, tablet, uploads
 
+STATIC_PREFIX = "/static/"
+NO_STORE = "no-store"
 CSP = (
     "default-src 'self'; script-src 'self'; style-src 'self'; img-src 'self' data:; "
     "connect-src 'self'; frame-ancestors 'none'; base-uri 'self'; form-action 'self'"
@@ -137,11 +139,18 @@ class SecurityHeaders:
             await self.app(scope, receive, send)
             return
 
+        # Every answer but a static file carries a login's data or a participant's state: no
+        # browser may keep it, so Back after logout asks the server again (and is sent to the
+        # login page) instead of showing the cached page with the user's name on it.
+        private = not str(scope.get("path", "")).startswith(STATIC_PREFIX)
+
         async def with_headers(message: Message) -> None:
             if message["type"] == "http.response.start":
                 headers = MutableHeaders(scope=message)
                 for name, value in self.HEADERS:
                     headers.setdefault(name, value)
+                if private:
+                    headers["Cache-Control"] = NO_STORE
             await send(message)
 
         await self.app(scope, receive, with_headers)
