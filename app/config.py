@@ -1,6 +1,7 @@
 """Settings, read from the environment with the prefix ``APP_`` (or a ``.env`` file).
 
-Every field here is documented in README.md's configuration table; a test fails when one is not.
+Every field here is documented in docs/reference.md's configuration table; a test fails when one
+is not.
 """
 
 from __future__ import annotations

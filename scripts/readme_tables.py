@@ -1,8 +1,9 @@
-"""The README's screening and refinement tables, from a fresh ``reproduce``'s results.json.
+"""The screening and refinement tables of docs/research-notes.md, from a fresh ``reproduce``'s
+results.json (they were the README's before it moved them to docs/).
 
-``python scripts/readme_tables.py OUT/results.json`` prints the Markdown the README's sections
-"Validation on the published evaluation study" and "Refining a policy toward the Wizard-of-Oz
-robot" quote, so their figures are regenerated instead of retyped.
+``python scripts/readme_tables.py OUT/results.json`` prints the Markdown that
+docs/research-notes.md's sections "Screening: validation on the published evaluation study" and
+"Refinement on the published data" quote, so their figures are regenerated instead of retyped.
 """
 
 from __future__ import annotations

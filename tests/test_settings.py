@@ -1,4 +1,4 @@
-"""Every setting is documented in the README, and production refuses dev defaults."""
+"""Every setting is documented in docs/reference.md, and production refuses dev defaults."""
 
 from __future__ import annotations
 
@@ -8,14 +8,16 @@ from pydantic import ValidationError
 from app.config import ROOT, Settings
 
 
-def test_every_setting_is_documented_in_the_readme():
-    readme = (ROOT / "README.md").read_text()
+def test_every_setting_is_documented_in_the_reference():
+    readme = (ROOT / "docs" / "reference.md").read_text()
     missing = [
         f"APP_{name.upper()}"
         for name in Settings.model_fields
         if f"`APP_{name.upper()}`" not in readme
     ]
-    assert missing == [], f"settings missing from README.md's configuration table: {missing}"
+    assert missing == [], (
+        f"settings missing from docs/reference.md's configuration table: {missing}"
+    )
 
 
 def test_a_short_secret_is_refused_outside_tests(tmp_path):
