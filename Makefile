@@ -22,6 +22,9 @@ $(VENV)/.dev: $(VENV)/.run
 	# Lite and Heavy, so that their tests and benchmarks run (landmark files from the npm registry).
 	# Optional models: without the registry their tests skip and say why, the rest goes on.
 	$(PY) scripts/build_pose_model.py --model lite --model heavy || echo "lite/heavy pose models not built"
+	# axe-core for the accessibility tests (tests/test_accessibility.py, in Chromium): without
+	# npm or the registry they skip and say why, except where APP_TEST_REQUIRE_AXE=1 (CI).
+	npm install --no-save --no-audit --no-fund --prefix build/axe axe-core@4.11.4 || echo "axe-core not installed: the accessibility tests will skip"
 	touch $@
 
 setup: $(VENV)/.run
