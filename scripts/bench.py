@@ -29,6 +29,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 PARTS = {
     "app": ["scripts/bench_app.py"],
+    "results": ["scripts/bench_results.py"],
     "bc": ["scripts/bench_bc.py"],
     "controller": ["scripts/bench_controller.py"],
     "ratings": ["scripts/bench_ratings.py"],

@@ -261,3 +261,56 @@ def test_within_run_check_lists_a_recorded_run_with_a_gap_and_skips_imported_one
     assert rows[1]["reason"] == "the performer's joints were not recorded at every step"
     assert rows[2]["reason"].startswith("the human hand was not recorded at every step")
     assert out["RBF-4"]["runs"] == 2 and out["RBF-4"]["n"] == 0
+
+
+@pytest.mark.slow
+def test_one_request_computes_each_feature_once_and_gets_the_same_results(imported_db):
+    """Issue 24: the results are computed with each episode's segmentations and features
+    memoised for the request, and the sensitivity grid's tests read t and p alone
+    (stats.paired_t). Every number is the one the plain computation (each call on its own, as
+    the module's other tests check it) gives, down to the JSON."""
+    from app.services import analyses
+
+    plain = {
+        "hbf_collection": hbf_selection,
+        "rbf_interpretation": rbf_interpreter,
+        "evaluation": evaluation,
+    }
+    for kind, analysis in plain.items():
+        sid = _sid(imported_db, kind)
+        expected = {"kind": kind, **analysis(imported_db, sid, AnalysisSettings())}
+        got = analyses.study_results(imported_db, sid)
+        assert json.dumps(got, sort_keys=True) == json.dumps(expected, sort_keys=True), kind
+
+
+def test_the_grid_t_test_is_the_full_test_s_t_and_p():
+    from app.domain import stats
+
+    rng = np.random.default_rng(24)
+    for n in (0, 1, 2, 3, 6, 17):
+        for _ in range(40):
+            a = list(rng.integers(1, 6, n).astype(float))
+            b = list(rng.integers(1, 6, n).astype(float))
+            if n > 2:
+                a[int(rng.integers(n))] = None  # an undefined value drops its pair
+            full = stats.paired_test(a, b)["t_test"]
+            assert stats.paired_t(a, b) == (full["t"], full["p"])
+    assert stats.paired_t([1.0, 2.0, 3.0], [0.0, 1.0, 2.0]) == (None, None)  # SD 0
+
+
+def test_a_login_or_an_export_keeps_the_cached_results_and_a_rating_does_not(imported_db):
+    from app.services import analyses, exporter
+    from app.services.accounts import authenticate
+    from app.storage import audit
+    from app.web.auth import create_user
+
+    sid = _sid(imported_db, "rbf_interpretation")
+    first = analyses.study_results(imported_db, sid)
+    create_user(imported_db, "cache", "lab day passphrase 1", "experimenter", actor="test")
+    authenticate(imported_db, "cache", "lab day passphrase 1")
+    for _ in exporter.export_study(imported_db, sid, "csv"):
+        pass
+    assert analyses.study_results(imported_db, sid) is first  # from the cache
+    with imported_db.write() as s:
+        audit.record(s, "test", "rating", f"study:{sid}")
+    assert analyses.study_results(imported_db, sid) is not first

@@ -114,6 +114,9 @@ first principles; speeds are in m/step because the true sampling period is unkno
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -380,8 +383,45 @@ def _rest_pose(p: np.ndarray, params: SegmentationParams) -> tuple[np.ndarray, s
     return ends[chosen], chosen
 
 
+# segment()'s results inside a ``memoised()`` block: (the positions object, its result) by
+# (id of the positions, params). None outside such a block.
+_MEMO: ContextVar[dict[tuple[int, SegmentationParams], tuple[Any, Segmentation]] | None] = (
+    ContextVar("segment_memo", default=None)
+)
+
+
+@contextmanager
+def memoised() -> Iterator[None]:
+    """Inside the block, :func:`segment` computes once per (positions object, params).
+
+    For a caller that computes many features of the same recorded arrays, as the analyses of a
+    study do (every RBF segments both hands again, at each point of the sensitivity grid): the
+    results are the same objects, computed once. The arrays passed in must not change inside
+    the block; the memo holds them, so an object's id cannot be reused while it lasts, and it
+    ends with the block (one per thread or task: a context variable).
+    """
+    token = _MEMO.set({})
+    try:
+        yield
+    finally:
+        _MEMO.reset(token)
+
+
 def segment(positions: np.ndarray, params: SegmentationParams = HUMAN_HAND_PARAMS) -> Segmentation:
     """Segment a (T, 3) hand trajectory into rest / reach / hold / withdraw / rest."""
+    memo = _MEMO.get()
+    if memo is None:
+        return _segment(positions, params)
+    key = (id(positions), params)
+    hit = memo.get(key)
+    if hit is not None and hit[0] is positions:
+        return hit[1]
+    seg = _segment(positions, params)
+    memo[key] = (positions, seg)
+    return seg
+
+
+def _segment(positions: np.ndarray, params: SegmentationParams) -> Segmentation:
     raw = np.asarray(positions, dtype=np.float64)
     if raw.ndim != 2 or raw.shape[1] != 3 or len(raw) < 2:
         raise ValueError(f"expected a (T, 3) trajectory with T >= 2, got {raw.shape}")

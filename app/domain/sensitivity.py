@@ -181,9 +181,7 @@ def rbf_grid(
             # Normalised over both conditions together, as the results tables show them.
             norm = normalise(a + b, c["normalisation"])["values"]
             na, nb = norm[: len(a)], norm[len(a) :]
-            r = stats.paired_test(na, nb, alpha=alpha)
-            t = (r.get("t_test") or {}).get("t")
-            p = (r.get("t_test") or {}).get("p")
+            t, p = stats.paired_t(na, nb)
             sig = p is not None and p < alpha
             sign = 0 if t is None or t == 0 else (1 if t > 0 else -1)
             results.setdefault(test, []).append((c, sig, sign))

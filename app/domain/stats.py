@@ -53,7 +53,7 @@ from collections.abc import Hashable, Mapping, Sequence
 from typing import Any, Literal, cast
 
 import numpy as np
-from scipy import optimize, stats
+from scipy import optimize, special, stats
 
 ZeroMethod = Literal["wilcox", "pratt", "zsplit"]
 ZERO_METHODS: tuple[str, ...] = ("wilcox", "pratt", "zsplit")
@@ -131,7 +131,10 @@ def holm(pvalues: Mapping[str, float | None]) -> dict[str, float | None]:
 
 
 def _nct_cdf(t: float, df: float, ncp: float) -> float:
-    return float(stats.nct.cdf(t, df, ncp))
+    # scipy.stats.nct.cdf is special.nctdtr behind argument checks and broadcasting that cost
+    # ~30 times the computation: the CI and power searches call it hundreds of times a test.
+    # Same value for every argument (NaN where the distribution's arguments are invalid).
+    return float(special.nctdtr(df, ncp, t))
 
 
 def _solve_ncp(t_obs: float, df: float, target: float) -> float | None:
@@ -367,6 +370,47 @@ def _bootstrap_dav_ci(
     return float(lo), float(hi)
 
 
+def _sd_of_differences(diff: np.ndarray) -> float | None:
+    n = int(diff.size)
+    sd_d = float(diff.std(ddof=1)) if n >= 2 else None
+    if sd_d is not None and sd_d <= _SD_RTOL * float(np.max(np.abs(diff))):
+        # Differences equal up to float rounding (e.g. 0.3 - 0.1 vs 0.2): a t of 1e15 would be
+        # an artefact, so this counts as zero variance.
+        sd_d = 0.0
+    return sd_d
+
+
+def _t_and_p(mean_d: float, sd_d: float, n: int) -> tuple[float, float]:
+    t = mean_d / (sd_d / math.sqrt(n))
+    return t, float(min(1.0, 2.0 * stats.t.sf(abs(t), n - 1)))
+
+
+def paired_t(
+    a: Sequence[float | None] | np.ndarray, b: Sequence[float | None] | np.ndarray
+) -> tuple[float | None, float | None]:
+    """The two-sided paired t-test's (t, p) alone, exactly as :func:`paired_test` reports them
+    (undefined pairs dropped, None where t is undefined).
+
+    For callers that run many tests and read only t and p, such as the sensitivity grids:
+    :func:`paired_test`'s effect-size intervals and power search (noncentral t inversions) cost
+    tens of milliseconds a test, which made a results page take seconds.
+    """
+    a_raw, b_raw = list(a), list(b)
+    if len(a_raw) != len(b_raw):
+        raise ValueError(f"a and b must be paired: lengths {len(a_raw)} and {len(b_raw)}")
+    kept = [(float(va), float(vb)) for va, vb in zip(a_raw, b_raw, strict=True)
+            if not (_undefined(va) or _undefined(vb))]  # fmt: skip
+    xa = np.array([x for x, _ in kept], dtype=np.float64)
+    xb = np.array([y for _, y in kept], dtype=np.float64)
+    diff = xa - xb
+    n = int(diff.size)
+    sd_d = _sd_of_differences(diff)
+    if n < 2 or sd_d is None or sd_d == 0.0:
+        return None, None
+    t, p = _t_and_p(float(diff.mean()), sd_d, n)
+    return _f(t), _f(p)
+
+
 def paired_test(
     a: Sequence[float | None] | np.ndarray,
     b: Sequence[float | None] | np.ndarray,
@@ -445,11 +489,7 @@ def paired_test(
     }
 
     mean_d = float(diff.mean()) if n else None
-    sd_d = float(diff.std(ddof=1)) if n >= 2 else None
-    if sd_d is not None and sd_d <= _SD_RTOL * float(np.max(np.abs(diff))):
-        # Differences equal up to float rounding (e.g. 0.3 - 0.1 vs 0.2): a t of 1e15 would be
-        # an artefact, so this counts as zero variance.
-        sd_d = 0.0
+    sd_d = _sd_of_differences(diff)
     sd_a = float(xa.std(ddof=1)) if n >= 2 else None
     sd_b = float(xb.std(ddof=1)) if n >= 2 else None
 
@@ -462,8 +502,8 @@ def paired_test(
         t_res["df"] = n - 1
     else:
         assert sd_d is not None and mean_d is not None
-        t = mean_d / (sd_d / math.sqrt(n))
-        t_res.update(t=t, df=n - 1, p=float(min(1.0, 2.0 * stats.t.sf(abs(t), n - 1))))
+        t, p = _t_and_p(mean_d, sd_d, n)
+        t_res.update(t=t, df=n - 1, p=p)
     result["t_test"] = t_res
     result["significant"] = (t_res["p"] < alpha) if t_res["p"] is not None else None
 

@@ -18,7 +18,9 @@ import math
 import re
 import threading
 from collections import Counter, defaultdict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import asdict, dataclass, field, replace
 from functools import cache
 from itertools import combinations
@@ -30,6 +32,7 @@ from sqlalchemy import func, select
 from app.domain import sensitivity, stats
 from app.domain.features import DiversionPair, manipulation_check, normalise
 from app.domain.laplacian import laplacian_score, select_representative
+from app.domain.segmentation import memoised as memoised_segmentation
 from app.domain.segmentation import segment
 from app.domain.tasks import get_task
 from app.domain.tasks.base import Arrays, FeatureDef, FeatureValue, Task
@@ -132,6 +135,26 @@ def load_study(db: Database, study_id: int, settings: AnalysisSettings) -> Study
 _DATA_ERRORS = (KeyError, TypeError, ValueError, IndexError)
 
 
+# Inside one results computation (``_memoised``): each feature's value by (feature, the arrays
+# object, params), with the arrays it was computed on (held, so an id is not reused). The status
+# counts, the tests, the manipulation check and the grid's default point ask for the same values.
+_FEATURE_MEMO: ContextVar[dict[tuple[str, int, Any], tuple[Any, FeatureValue]] | None] = ContextVar(
+    "feature_memo", default=None
+)
+
+
+@contextmanager
+def _memoised() -> Iterator[None]:
+    """Features and segmentations computed once per request: the episodes' arrays do not
+    change while their results are computed."""
+    token = _FEATURE_MEMO.set({})
+    try:
+        with memoised_segmentation():
+            yield
+    finally:
+        _FEATURE_MEMO.reset(token)
+
+
 def _total(f: FeatureDef) -> FeatureDef:
     """``f`` whose compute never raises on an episode's data: a value it cannot compute is
     undefined, with the reason (and the arrays the episode lacks), as any other undefined value.
@@ -146,14 +169,21 @@ def _total(f: FeatureDef) -> FeatureDef:
     compute = f.compute
 
     def total(arrays: Any, params: Any) -> FeatureValue:
+        memo = _FEATURE_MEMO.get()
+        key = (f.id, id(arrays), params)
+        if memo is not None and (hit := memo.get(key)) is not None and hit[0] is arrays:
+            return hit[1]
         try:
-            return compute(arrays, params)
+            value = compute(arrays, params)
         except _DATA_ERRORS as e:
             absent = [k for k in STEP_ARRAYS if k in arrays and arrays[k] is None]
             why = f"cannot be computed: {e}"
             if absent:
                 why += f" (not recorded at every step: {', '.join(absent)})"
-            return FeatureValue(None, f.unit, reason=why)
+            value = FeatureValue(None, f.unit, reason=why)
+        if memo is not None:
+            memo[key] = (arrays, value)
+        return value
 
     return replace(f, compute=total)
 
@@ -789,13 +819,30 @@ _CACHE_LOCK = threading.Lock()
 _COMPUTING: dict[tuple[Any, ...], threading.Lock] = {}
 
 
+# Audited actions that change no analysis input (episodes, ratings, exclusions, designs):
+# account events (their target is a user) and exports. They leave the cache as it is, so that
+# a login, which writes an event, does not make the next results page compute everything again.
+_NOT_INPUTS = ("login_failed", "export", "export_failed")
+
+
 def _state(db: Database, study_id: int) -> tuple[str, int | None]:
-    """The study's kind and the latest audit event: what the cache is keyed by."""
+    """The study's kind and the latest audit event that can change an analysis: what the cache
+    is keyed by."""
     with db.read() as s:
         st = s.get(Study, study_id)
         if st is None:
             raise LookupError(f"study {study_id} not found")
-        return st.kind, s.scalar(select(func.max(AuditEvent.id)))
+        # Newest first on the primary key: stops at the first event that counts.
+        last = s.scalar(
+            select(AuditEvent.id)
+            .where(
+                ~AuditEvent.action.in_(_NOT_INPUTS),
+                func.coalesce(AuditEvent.target, "").not_like("user:%"),
+            )
+            .order_by(AuditEvent.id.desc())
+            .limit(1)
+        )
+        return st.kind, last
 
 
 def study_results(
@@ -806,7 +853,8 @@ def study_results(
     Cached per (database, study, settings, latest audit event): every change that can alter a
     result (import, rating, exclusion, an episode created, completed or aborted: the row
     ledger's event) writes an audit event, so a new event invalidates the cache and an
-    unchanged database answers from memory. A recording's step flushes write none; they only
+    unchanged database answers from memory. Account events and exports (``_NOT_INPUTS``)
+    change no input and are not counted. A recording's step flushes write none; they only
     touch incomplete episodes, which the analyses leave out.
 
     Thread-safe: concurrent requests for one key compute it once (the others wait for that
@@ -828,7 +876,10 @@ def study_results(
                 hit = _CACHE.get(key)  # computed by the request this one waited for
             if hit is not None:
                 return hit
-            out = _study_results(db, study_id, kind, settings)
+            # Each RBF segments both hands of an episode again, at every point of the
+            # sensitivity grid: once per request is enough (the arrays do not change in it).
+            with _memoised():
+                out = _study_results(db, study_id, kind, settings)
             if _state(db, study_id)[1] == last:
                 with _CACHE_LOCK:
                     if len(_CACHE) > 64:

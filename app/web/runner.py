@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from datetime import datetime
 from typing import Any, Literal
+from urllib.parse import urlsplit
 
 import httpx
 from fastapi import APIRouter, Form, HTTPException, Request
@@ -16,8 +17,9 @@ from app import signing
 from app.domain import session_flow as flow
 from app.domain.questionnaires import BLOCKS
 from app.domain.study import DEFAULT_RATING_ANCHORS, DEFAULT_RATING_QUESTION, StudyConfig
-from app.services import access, bc_training, exclusions, recording, runner
+from app.services import access, bc_training, exclusions, incidents, recording, runner
 from app.services.controller_client import ControllerClient
+from app.storage.estop import describe as describe_session
 from app.services.errors import Conflict
 from app.web.deps import DbDep, UserDep
 from app.web.errors import ErrorOut
@@ -398,9 +400,9 @@ def record(request: Request, session_id: int, db: DbDep, user: UserDep) -> dict[
     return {"episode_id": episode_id, "request": req}
 
 
-def _forward(request: Request, path: str) -> Any:
+def _forward(request: Request, path: str, payload: Any = None) -> Any:
     try:
-        r = _client(request).post(path, timeout=2)
+        r = _client(request).post(path, payload, timeout=2)
     except httpx.HTTPError as e:
         raise _unreachable(request, e) from None
     try:
@@ -419,9 +421,61 @@ def _forward(request: Request, path: str) -> Any:
     response_model=dict[str, Any],
     responses=CONTROLLER_DOWN,
 )
-def estop(request: Request, db: DbDep, user: UserDep) -> Any:
-    out = _forward(request, "/estop")
-    recording.controller_command(db, user.username, "estop")
+def estop(request: Request, db: DbDep, user: UserDep, body: EstopIn | None = None) -> Any:
+    out = _forward(request, "/estop")  # first: the robot stops before anything is written
+    client, page = _where_from(request, body.page if body else None)
+    episode_id = out.get("episode_id") if isinstance(out, dict) else None
+    incidents.estop_pressed(
+        db, user.username, episode_id, body.session_id if body else None, client, page
+    )
+# The app sends no Referer (Referrer-Policy: no-referrer): its pages name themselves.
+PAGE = Field(None, max_length=200, description="the page it was pressed on (path), for the audit")
+
+
+class EstopIn(BaseModel):
+    session_id: int | None = Field(
+        None, description="the session whose page sent it (used when no episode is running)"
+    )
+    page: str | None = PAGE
+
+
+class ReleaseIn(BaseModel):
+    confirm_session_id: int | None = Field(
+        None,
+        description="the session the e-stop concerns (GET /api/controller/estop/session): "
+        "whoever releases confirms which participant is at the robot",
+    )
+    page: str | None = PAGE
+
+
+class EstopSession(BaseModel):
+    session_id: int
+    participant: str | None
+    study_id: int
+    study: str | None
+    trial: str | None = Field(
+        description="the trial it was pressed during, e.g. 1.2 (normal:RBF-1)"
+    )
+    pressed_by: str
+    pressed_at: str
+
+
+class EstopConcern(BaseModel):
+    session: EstopSession | None = Field(
+        description="the session the engaged e-stop was pressed during (None: none known)"
+    )
+    describe: str | None = Field(description="that session in words, as the release names it")
+
+
+def _where_from(request: Request, page: str | None) -> tuple[str | None, str | None]:
+    """The client's address and the page (path) the request came from, for the audit."""
+    client = request.client.host if request.client else None
+    referer = request.headers.get("referer")
+    if page is None and referer:
+        page = urlsplit(referer).path
+    return client, page
+
+
     return out
 
 
@@ -431,10 +485,31 @@ def estop(request: Request, db: DbDep, user: UserDep) -> Any:
     response_model=dict[str, Any],
     responses=CONTROLLER_DOWN,
 )
-def estop_release(request: Request, db: DbDep, user: UserDep) -> Any:
+def estop_release(request: Request, db: DbDep, user: UserDep, body: ReleaseIn | None = None) -> Any:
+    """409 unless ``confirm_session_id`` names the session the engaged e-stop concerns (none
+    needed while it concerns none, or the controller is not e-stopped)."""
+    confirm = body.confirm_session_id if body else None
+    try:
+        engaged = bool(_client(request).get("/state", timeout=2).json().get("estop"))
+    except (httpx.HTTPError, ValueError) as e:
+        raise HTTPException(502, f"controller unreachable at {_controller(request)}: {e}") from None
+    if engaged:
+        incidents.check_release(db, confirm)
     out = _forward(request, "/estop/release")
-    recording.controller_command(db, user.username, "estop_release")
+    client, page = _where_from(request, body.page if body else None)
+    incidents.estop_released(db, user.username, client, page, confirm)
     return out
+@router.get(
+    "/api/controller/estop/session",
+    tags=["api"],
+    response_model=EstopConcern,
+)
+def estop_session(db: DbDep, user: UserDep) -> dict[str, Any]:
+    """Which session the engaged e-stop concerns: what its release must confirm."""
+    label = incidents.concerned(db)
+    return {"session": label, "describe": describe_session(label) if label else None}
+
+
 
 
 @router.post(
@@ -450,7 +525,7 @@ def stop(request: Request, db: DbDep, user: UserDep) -> Any:
     "/api/controller/state",
     tags=["api"],
     response_model=dict[str, Any],
-    responses=CONTROLLER_DOWN,
+    responses=CONTROLLER_DOWN | {409: {"model": ErrorOut}},
 )
 def controller_state(request: Request) -> Any:
     try:
@@ -465,7 +540,11 @@ def controller_state(request: Request) -> Any:
     response_class=StreamingResponse,
     responses={200: {"content": {"text/event-stream": {}}}},
 )
-async def controller_live(request: Request) -> StreamingResponse:
+async def controller_live(
+    request: Request, db: DbDep, user: UserDep, session_id: int | None = None
+) -> StreamingResponse:
+    """``session_id``: the session page's stream; the controller out of reach while that
+    session runs, and back again (restarted or not), goes into its story (its audit)."""
     client = _client(request)
 
     async def relay():
@@ -475,11 +554,23 @@ async def controller_live(request: Request) -> StreamingResponse:
                     if await request.is_disconnected():
                         break
                     yield chunk
-        except httpx.HTTPError as e:
+        except (httpx.HTTPError, ValueError) as e:
+            if session_id is not None:
+                await run_in_threadpool(
+                    incidents.controller_lost, db, session_id, boot, str(e), actor
+                )
             yield f"event: error\ndata: controller unreachable: {e}\n\n".encode()
+    if session_id is not None:
+        access.require_session(db, user, session_id, "viewer")
+    actor = user.username
 
     return StreamingResponse(relay(), media_type="text/event-stream")
+        boot: str | None = None
 
+            if session_id is not None:
+                st = await run_in_threadpool(lambda: client.get("/state", timeout=2).json())
+                boot = st.get("boot_id") if isinstance(st, dict) else None
+                await run_in_threadpool(incidents.controller_reached, db, session_id, boot, actor)
 
 # -- pages ----------------------------------------------------------------------------------
 
