@@ -10,7 +10,18 @@
     return fetch(path, { method: "POST" }).then((r) => r.json());
   }
   document.getElementById("estop").addEventListener("click", () => post("/estop"));
-  document.getElementById("release").addEventListener("click", () => post("/estop/release"));
+  // The release names the session the e-stop was pressed during: whoever releases confirms
+  // which participant is at the robot (the robot moves again next to them).
+  document.getElementById("release").addEventListener("click", async () => {
+    const c = await fetch("/estop/session", { cache: "no-store" }).then((r) => r.json()).catch(() => ({}));
+    const who = c.describe ? `The e-stop was pressed during ${c.describe}.\n` : "";
+    if (!confirm(`${who}Release the emergency stop? The robot moves again: check that nobody is within its reach.`)) return;
+    const body = c.session ? { confirm_session_id: c.session.session_id } : {};
+    const r = await fetch("/estop/release", {
+      method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body),
+    });
+    if (!r.ok) alert((await r.json().catch(() => ({}))).detail || r.statusText);
+  });
 
   // MediaPipe world frame: x right, y down, metres around the hips; 1 m = 120 px.
   function toPx(p) {

@@ -68,16 +68,45 @@ async function act(kind) {
   refresh();
 }
 document.addEventListener('click', (e) => { const b = e.target.closest('[data-act]'); if (b) act(b.dataset.act); });
-document.getElementById('estop').addEventListener('click', () => api('POST', '/api/controller/estop')
+// The page's session goes with the e-stop: the stop belongs to its story even between episodes.
+document.getElementById('estop').addEventListener('click', () => api('POST', '/api/controller/estop', {session_id: Number(sid), page: location.pathname})
   .then(() => { document.getElementById('estop-banner').hidden = false; }).catch(showError));
 // A release clears what the stop left on screen (its banner, the refusals it caused).
 const released = () => { document.getElementById('estop-banner').hidden = true; showError(null); };
-document.getElementById('estop-release').addEventListener('click', () => api('POST', '/api/controller/estop/release')
-  .then(released).catch(showError));
+// The release names the session the e-stop was pressed during (it may be another page's):
+// whoever releases confirms which participant is at the robot, which then moves again.
+const dialog = document.getElementById('release-dialog');
+let releaseFor = null;
+function releaseError(e) { const p = document.getElementById('release-error'); p.hidden = !e; p.textContent = e ? String(e.message || e) : ''; }
+document.getElementById('estop-release').addEventListener('click', async () => {
+  showError(null); releaseError(null);
+  let c;
+  try { c = await api('GET', '/api/controller/estop/session'); } catch (e) { showError(e); return; }
+  const s = c.session;
+  releaseFor = s ? s.session_id : null;
+  const text = document.getElementById('release-session');
+  const confirmBtn = document.getElementById('release-confirm');
+  if (s) {
+    text.textContent = `The e-stop was pressed during session ${s.session_id}: participant ${s.participant}, study “${s.study}”` +
+      (s.trial ? `, trial ${s.trial}` : '') + ` (by ${s.pressed_by}).` + (String(s.session_id) !== sid ? ' That is not this page\'s session.' : '');
+    confirmBtn.textContent = `Release for participant ${s.participant}`;
+  } else {
+    text.textContent = 'No session is named by the e-stop.';
+    confirmBtn.textContent = 'Release';
+  }
+  dialog.showModal();
+});
+document.getElementById('release-cancel').addEventListener('click', () => dialog.close());
+document.getElementById('release-confirm').addEventListener('click', () => {
+  const body = releaseFor === null ? {page: location.pathname} : {confirm_session_id: releaseFor, page: location.pathname};
+  api('POST', '/api/controller/estop/release', body)
+    .then(() => { dialog.close(); released(); }).catch(releaseError);
+});
 // The tablet's pairing block (link, QR code, connected indicator): static/tablet_pairing.js.
 
 const panel = window.RobotPanel(document.getElementById('live'), {onRelease: released});
-const live = new EventSource('/api/controller/live');
+// With the session: the controller out of reach while it runs goes into its timeline.
+const live = new EventSource(`/api/controller/live?session_id=${sid}`);
 live.onmessage = (m) => {
   let s;
   try { s = JSON.parse(m.data); } catch (e) { return; /* a partial message */ }

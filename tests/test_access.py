@@ -120,6 +120,9 @@ NOT_STUDY_SCOPED = {
     ("POST", "/api/import"): "loads the published data: lab-wide and read-only to everyone",
     ("POST", "/api/controller/estop"): "the robot's emergency stop: every logged-in user",
     ("POST", "/api/controller/estop/release"): "the robot's safety controls",
+    ("GET", "/api/controller/estop/session"): (
+        "which session the e-stop concerns: what a release confirms (every logged-in user)"
+    ),
     ("POST", "/api/controller/stop"): "the robot's safety controls",
     ("GET", "/api/controller/state"): "the robot's state, no study data",
     ("GET", "/api/controller/live"): "the controller's live view",

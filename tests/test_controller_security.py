@@ -195,12 +195,16 @@ def test_a_cross_origin_page_in_chromium_cannot_release_the_estop(controller):
                 # the way, which would prove nothing).
                 st = httpx.get(base + "/state").json()
                 assert st["refused_requests"] - refused == 3
-                # The live page's own button releases it: the same browser, the same login.
+                # The live page's own button releases it: the same browser, the same login,
+                # once its confirmation is accepted.
+                asked: list[str] = []
+                page.once("dialog", lambda d: (asked.append(d.message), d.accept()))
                 page.click("#release")
                 deadline = time.monotonic() + 5
                 while _estop(base):
                     assert time.monotonic() < deadline, "the live page could not release"
-                    time.sleep(0.05)
+                    page.wait_for_timeout(50)  # (lets Playwright dispatch the dialog event)
+                assert asked and "Release the emergency stop?" in asked[0], asked
             finally:
                 browser.close()
     finally:

@@ -258,6 +258,7 @@ def test_a_whole_rbf_session_in_the_browser(stack, browser, module_imported_db):
     page.locator("#estop").click()
     expect(page.locator("#ctl-status")).to_contain_text("E-STOP")
     page.locator("#estop-release").click()
+    page.locator("#release-confirm").click()  # the dialog naming this session
     expect(page.locator("#ctl-status")).not_to_contain_text("E-STOP")
     expect(page.locator("#error")).to_be_hidden()
     _shot(page, "runner-after-two-trials", full_page=True)

@@ -116,8 +116,9 @@ def test_estop_banner_and_the_live_panel(stack, page):
     _shot(page, "estop-banner")
     page.locator('[data-act="record"]').click()
     expect(page.locator("#error")).to_contain_text("emergency stop")
-    # Release: the banner goes, and so does the refusal it caused.
+    # Release (confirmed for this session): the banner goes, and so does the refusal it caused.
     page.locator("#estop-release").click()
+    page.locator("#release-confirm").click()
     expect(banner).to_be_hidden()
     expect(page.locator("#error")).to_be_hidden()
     expect(panel.locator("[data-live=status]")).not_to_contain_text("E-STOP")

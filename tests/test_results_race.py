@@ -175,7 +175,8 @@ def test_results_and_episode_pages_under_recording_stall_and_estop(stack, import
         at_step(20)
         assert _ok(exp.post("/api/controller/estop"))["estop"] is True
         _wait(lambda: not state()["running"], "the e-stopped episode to end")
-        assert _ok(exp.post("/api/controller/estop/release"))["estop"] is False
+        released = exp.post("/api/controller/estop/release", json={"confirm_session_id": sid})
+        assert _ok(released)["estop"] is False
         again = record()
         rate(again, 2)
         _wait(lambda: hammer.counts.get(200, 0) > 50, "the pages to be requested")

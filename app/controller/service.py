@@ -14,7 +14,11 @@ API:
   from the study's earlier normal-mode episodes (``app.controller.diversion_prior``); the value used
   is in the episode's mode info and in ``/state``'s ``last_episode``.
 * ``POST /stop`` ends the running episode early (kept, incomplete, flagged "stopped").
-* ``POST /estop`` / ``POST /estop/release``: the emergency stop (see ``loop``).
+* ``POST /estop`` / ``POST /estop/release``: the emergency stop (see ``loop``). ``/estop``
+  answers the id of the episode it stopped; those pressed on the live page (not forwarded by the
+  web server, which audits its own) are audited here. A release from the live page confirms the
+  session the e-stop concerns (``{"confirm_session_id": N}``, app.storage.estop), named by
+  ``GET /estop/session``.
 * ``GET /state``: mode, step, episode id, pose ok, joints, loop timing p50/p99, late steps, health;
   between episodes also ``robot_health`` (a real Pepper's battery and joint temperatures from
   ALMemory; {} for the simulator).
@@ -49,6 +53,7 @@ import json
 import logging
 import threading
 import traceback
+import uuid
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -79,6 +84,7 @@ from app.controller.robot import Clock, MonotonicClock, Robot
 from app.domain.diversion import DiversionParams
 from app.domain.tasks import FISTBUMP
 from app.storage import audit
+from app.storage import estop as estops
 from app.storage.db import Database
 from app.storage.models import Study
 from app.storage.repo import episode_arrays
@@ -99,6 +105,11 @@ class EpisodeRequest(BaseModel):
     steps: int = Field(FISTBUMP.steps, ge=1, le=10000)
     step_period: float = Field(FISTBUMP.step_period, gt=0, le=10)
     replay_episode_id: int | None = None
+
+
+class ReleaseIn(BaseModel):
+    # The session the person releasing confirms is at the robot (app.storage.estop).
+    confirm_session_id: int | None = None
 
 
 class Controller:
@@ -123,6 +134,9 @@ class Controller:
         pose_cpus: str | None = None,
     ) -> None:
         self.db = db
+        # Names this process in /state: the web server tells a restarted controller from one
+        # that was out of reach for a moment (app.services.incidents).
+        self.boot_id = uuid.uuid4().hex
         self.clock = clock or MonotonicClock()
         self.robot_kind, self.pose_kind = robot, pose
         self.video, self.camera = video, camera
@@ -315,11 +329,49 @@ class Controller:
     def stop(self) -> None:
         self.loop.request_stop()
 
-    def estop(self) -> None:
+    def estop(self) -> int | None:
+        """Stop now; the id of the episode it stopped (None between episodes)."""
+        running = self.running
         log.warning("e-stop")
         self.loop.estop()
         # No loop step will come: halt from here (the loop thread is not using the robot).
         self._while_idle(self.loop.halt)
+        episode_id = self.loop.state.get("episode_id") if running else None
+        return int(episode_id) if episode_id is not None else None
+
+    def report_cut_off(self) -> dict[int, list[int]]:
+        """At start: audit, on each session, the episodes an earlier run left unfinished (it
+        was killed or lost mid-recording) that no restart reported yet."""
+        with self.db.write() as s:
+            found = estops.cut_off_episodes(s)
+            for sid, eids in found.items():
+                audit.record(
+                    s, "controller", estops.RESTARTED, estops.session_target(sid),
+                    {"episodes_cut_off": eids, "boot_id": self.boot_id},
+                )  # fmt: skip
+        return found
+
+    def audit_direct(self, actor: str, action: str, details: dict[str, Any]) -> None:
+        """Audit an e-stop or release pressed on this process's own live page (the web server
+        audits those it forwards), on the session it concerns."""
+        try:
+            with self.db.write() as s:
+                target = None
+                if action == estops.ESTOP:
+                    eid = details.get("episode_id")
+                    place = estops.episode_place(s, eid) if eid is not None else None
+                    if place is not None:
+                        target, details = (
+                            estops.session_target(place[0]),
+                            details | {"trial": place[1]},
+                        )
+                else:
+                    label = estops.concerned_session(s)
+                    target = estops.session_target(label["session_id"] if label else None)
+                audit.record(s, actor, action, target, details)
+        except Exception:
+            # The robot is stopped (or released) already: a failed audit must not hide that.
+            log.exception("auditing the live page's %s failed", action)
 
     def _while_idle(self, use_robot: Callable[[], None]) -> None:
         """Run ``use_robot`` if no episode runs, under the lock the loop thread starts under,
@@ -360,6 +412,7 @@ class Controller:
             pose_source=self.pose_kind,
             skeleton=None if obs is None else {"wrist": obs[:3], "elbow": obs[3:]},
             leftover_incomplete=self.leftover,
+            boot_id=self.boot_id,
             last_episode=self.last_episode,
             health="error" if self.last_error else ("estop" if s.get("estop") else "ok"),
             last_error=self.last_error,
@@ -493,18 +546,63 @@ def create_app(controller: Controller, secret: str, app_url: str) -> FastAPI:
         controller.stop()
         return {"ok": True}
 
-    @app.post("/estop", dependencies=[Depends(guard.post_checks)])
-    def post_estop() -> dict[str, Any]:
-        controller.estop()
-        return {"ok": True, "estop": True}
+    async def from_web_server(request: Request) -> bool:
+        await guard.post_checks(request)
+        try:
+            return await guard.signed(request)
+        except HTTPException:
+            return False  # an e-stop is never refused: it is audited here as a direct one
+
+    def _client_host(request: Request) -> str | None:
+        return request.client.host if request.client else None
+
+    @app.post("/estop")
+    def post_estop(request: Request, signed: bool = Depends(from_web_server)) -> dict[str, Any]:
+        episode_id = controller.estop()
+        if not signed:
+            # The web server audits the e-stops it forwards; this one came from elsewhere.
+            login = guard.login(request)
+            details: dict[str, Any] = {"via": "controller live page"}
+            if _client_host(request):
+                details["client"] = _client_host(request)
+            if episode_id is not None:
+                details["episode_id"] = episode_id
+            who = str(login["user"]) if login else "controller live page (not logged in)"
+            controller.audit_direct(who, estops.ESTOP, details)
+        return {"ok": True, "estop": True, "episode_id": episode_id}
+
+    @app.get("/estop/session", dependencies=[Depends(guard.reader)])
+    def get_estop_session() -> dict[str, Any]:
+        """The session the engaged e-stop concerns: what the live page's release confirms."""
+        with controller.db.read() as s:
+            label = estops.concerned_session(s)
+        return {
+            "estop": controller.loop.estopped,
+            "session": label,
+            "describe": estops.describe(label) if label else None,
+        }
 
     @app.post("/estop/release")
-    def post_release(user: str | None = Depends(guard.experimenter)) -> dict[str, Any]:
+    def post_release(
+        request: Request,
+        body: ReleaseIn | None = None,
+        user: str | None = Depends(guard.experimenter),
+    ) -> dict[str, Any]:
+        confirm = body.confirm_session_id if body else None
+        if user is not None and controller.loop.estopped:
+            # The web server checked the releases it forwards; this one is from the live page.
+            with controller.db.read() as s:
+                why = estops.release_refusal(s, confirm)
+            if why:
+                raise HTTPException(409, why)
         controller.release()
         if user is not None:
-            # The web server audits the releases it forwards; this one came from the live page.
-            with controller.db.write() as s:
-                audit.record(s, user, "estop_release", None, {"via": "controller live page"})
+            details: dict[str, Any] = {"via": "controller live page"}
+            if _client_host(request):
+                details["client"] = _client_host(request)
+            if confirm is not None:
+                details["confirmed_session"] = confirm
+            controller.audit_direct(user, estops.RELEASE, details)
         return {"ok": True, "estop": False}
 
     @app.get("/state")
@@ -625,6 +723,10 @@ def main(argv: list[str] | None = None) -> int:
         pose_in_step=args.pose_in_step, pose_cpus=None if args.pose_cpus == "none" else "auto",
     )  # fmt: skip
     try:
+        try:
+            controller.report_cut_off()
+        except Exception:
+            log.exception("reporting the episodes an earlier run left unfinished failed")
         settings = get_settings()
         app = create_app(controller, settings.secret_key, settings.web_url)
         uvicorn.run(app, host=args.host, port=args.port, log_level="warning")

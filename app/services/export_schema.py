@@ -305,6 +305,26 @@ TABLES: tuple[Table, ...] = (
             ),
             P_EXCL,
             Col("participant_excluded_reason", "string", "why the participant is excluded"),
+            Col("estops", "integer", "emergency stops pressed during the session"),
+            Col(
+                "estop_releases",
+                "string",
+                "who released each e-stop, from which address, at what time (UTC), "
+                "'; '-separated (e.g. 'alice from 10.0.0.5 at 14:03:12')",
+            ),
+            Col(
+                "controller_losses",
+                "integer",
+                "times the controller could not be reached while the session ran",
+            ),
+            Col(
+                "controller_restarts", "integer", "times the controller came back as a new process"
+            ),
+            Col(
+                "episodes_cut_off",
+                "string",
+                "ids of episodes a controller restart found unfinished (incomplete), ';'-separated",
+            ),
         ),
         primary_key=("session_id",),
     ),

@@ -12,13 +12,14 @@ import hashlib
 import io
 import json
 import logging
+import tempfile
 import zipfile
 from collections import defaultdict
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, cast
+from typing import IO, Any, cast
 
 import numpy as np
 from sqlalchemy import func, select
@@ -29,8 +30,8 @@ from app.domain.robots import pepper
 from app.domain.tasks.base import Arrays, FeatureDef
 from app.domain.timing import STEP_TIMINGS
 from app.services import export_schema as xs
-from app.services import outcomes
-from app.services.errors import Invalid, NotFound
+from app.services import incidents, outcomes
+from app.services.errors import Failed, Invalid, NotFound
 from app.storage import audit, repo
 from app.storage.db import Database
 from app.storage.models import (
@@ -38,6 +39,7 @@ from app.storage.models import (
     Episode,
     Participant,
     Section,
+    Step,
     Study,
     StudySession,
     Trial,
@@ -78,6 +80,16 @@ class ExportError(Invalid):
     pass
 
 
+class ExportFailed(Failed):
+    """The export could not be built: nothing was sent or written, ``export_failed`` audited."""
+
+
+# An export is built whole before its first byte leaves (a failure midway must answer an
+# error, never a 200 with a truncated zip); up to this size in memory, beyond it on disk.
+SPOOL_BYTES = 32 * 1024 * 1024
+CHUNK_BYTES = 256 * 1024
+
+
 class _Sink(io.RawIOBase):
     """A write-only stream whose bytes are taken out by the generator after each write."""
 
@@ -112,6 +124,9 @@ class _Zip:
         self.sink = _Sink()
         self.zf = zipfile.ZipFile(self.sink, "w", compression=zipfile.ZIP_DEFLATED)
         self.manifest: list[dict[str, Any]] = []
+        # Recorded episodes a layout has no place for (the published one), named in the
+        # manifest with why.
+        self.left_out: list[dict[str, Any]] = []
 
     def add(self, name: str, data: bytes, rows: int) -> bytes:
         self.zf.writestr(name, data)
@@ -144,10 +159,13 @@ class ExportOptions:
 def export_study(
     db: Database, study_id: int, format: str, options: ExportOptions | None = None
 ) -> Iterator[bytes]:
-    """Yields the zip's bytes. Raises ExportError before the first byte if it cannot start.
+    """The zip's bytes. Raises ExportError if it cannot start (a bad request), ExportFailed
+    if building it failed; either before any byte is given out, since the whole zip is built
+    (in memory, or on disk beyond ``SPOOL_BYTES``) before this returns.
 
     The export itself is an audit event (who took which participant data out, with or
-    without demographics); the manifest records the chain head that event made.
+    without demographics), recorded once its files are built; the manifest records the chain
+    head that event made. A failed export records ``export_failed`` with the error instead.
     """
     opts = options or ExportOptions()
     if format not in FORMATS:
@@ -181,6 +199,47 @@ def export_study(
             "design_version": study.design_version,
             "archived": study.archived,
         }
+    gen = _published(db, study_meta) if format == "published" else _csv(db, study_meta, opts)
+    spool = tempfile.SpooledTemporaryFile(max_size=SPOOL_BYTES)  # noqa: SIM115  # closed by _chunks
+    try:
+        z = None
+        for item in gen:
+            if isinstance(item, _Zip):
+                z = item
+            elif item:
+                spool.write(item)
+        assert z is not None
+        meta = _audit_export(db, study_id, study_meta, format, opts, z)
+        spool.write(z.finish(meta))
+    except Exception as e:
+        spool.close()
+        why = f"{type(e).__name__}: {e}"
+        # One line (a command's stderr stays one line); the traceback at debug level.
+        log.error(
+            "export of study %s (%s) by %s failed: %s", study_id, format, opts.actor, why,
+            exc_info=log.isEnabledFor(logging.DEBUG),
+        )  # fmt: skip
+        with db.write() as s:
+            audit.record(
+                s, opts.actor, "export_failed", f"study:{study_id}",
+                {"format": format, "demographics": opts.include_demographics, "error": why[:500]},
+            )  # fmt: skip
+        raise ExportFailed(
+            f"export of study {study_id} ({format}) failed: {why}; nothing was written"
+        ) from e
+    spool.seek(0)
+    return _chunks(spool)
+
+
+def _audit_export(
+    db: Database,
+    study_id: int,
+    study_meta: dict[str, Any],
+    format: str,
+    opts: ExportOptions,
+    z: _Zip,
+) -> dict[str, Any]:
+    """Record the export (once its files are built) and the manifest's fields for it."""
     with db.write() as s:
         audit.record(
             s,
@@ -208,23 +267,17 @@ def export_study(
         "demographics_included": opts.include_demographics,
         "audit": {"chain_id": chain, "head_event_id": head[0], "head_hash": head[1]},
     }
-    gen = (
-        _published(db, study_id, study_meta["kind"], study_meta["config"])
-        if format == "published"
-        else _csv(db, study_meta, opts)
-    )
-    return _with_meta(gen, meta)
+    if z.left_out:
+        meta["left_out"] = z.left_out
+    return meta
 
 
-def _with_meta(gen: Iterator[bytes | _Zip], meta: dict[str, Any]) -> Iterator[bytes]:
-    z = None
-    for item in gen:
-        if isinstance(item, _Zip):
-            z = item
-        elif item:
-            yield item
-    assert z is not None
-    yield z.finish(meta)
+def _chunks(f: IO[bytes]) -> Iterator[bytes]:
+    try:
+        while chunk := f.read(CHUNK_BYTES):
+            yield chunk
+    finally:
+        f.close()
 
 
 def _subject_numbers(infos: list[EpisodeInfo]) -> dict[int, int]:
@@ -241,14 +294,168 @@ def _subject_numbers(infos: list[EpisodeInfo]) -> dict[int, int]:
     return numbers
 
 
+# The platform's sidecar in each recording folder of the published layout (fmt.EPISODES_FILE).
+PUBLISHED_EPISODE_COLUMNS = [
+    "episode_index", "episode_id", "participant", "section_position", "trial_position",
+    "condition", "block", "n_steps", "step_period", "incomplete", "excluded",
+    "excluded_reason", "participant_excluded", "flags", "content_sha256", "left_out_reason",
+    "mode_info", "source",
+]  # fmt: skip
+PUBLISHED_PARTICIPANT_COLUMNS = [
+    "participant", "participant_excluded", "participant_excluded_reason", "session_status",
+    "participant_index", "consent_version",
+]  # fmt: skip
+LEFT_OUT_FOLDER = "left_out"
+PARTICIPANTS_FILE = "participants.csv"
+
+
+def _one_per_trial(
+    infos: list[EpisodeInfo],
+) -> tuple[list[EpisodeInfo], list[tuple[EpisodeInfo, str]]]:
+    """The published layout has one recording per trial: each trial's latest complete episode.
+
+    An earlier complete recording of the same trial (a redo) and an incomplete one (an e-stop,
+    a stop, a controller that died) have no place in the authors' folders; they are returned
+    with why, for the platform's ``left_out/`` folder and the manifest."""
+    latest: dict[int, EpisodeInfo] = {}
+    left_out: list[tuple[EpisodeInfo, str]] = []
+    for i in sorted(infos, key=lambda x: x.id):
+        if i.incomplete:
+            why = [f for f in i.flags if not f.startswith(("mode:", "pose:"))]
+            left_out.append(
+                (i, f"incomplete ({', '.join(why)})" if why else
+                 "incomplete (the recording never finished: the controller stopped mid-episode)")
+            )  # fmt: skip
+            continue
+        prev = latest.get(i.trial_id)
+        if prev is not None:
+            left_out.append((prev, f"recorded again ({prev.excluded_reason or 'a later take'})"))
+        latest[i.trial_id] = i
+    return sorted(latest.values(), key=lambda x: x.id), sorted(left_out, key=lambda x: x[0].id)
+
+
+def _planned_sections(s: Session, study_id: int) -> dict[int, list[str]]:
+    """Each participant's section conditions in presentation order, as planned: the order
+    lists describe the design a participant ran under, skipped or unreached runs included."""
+    q = (
+        select(StudySession.participant_id, Section.condition)
+        .join(Section, Section.session_id == StudySession.id)
+        .where(StudySession.study_id == study_id)
+        .order_by(StudySession.participant_id, Section.position)
+    )
+    plans: dict[int, list[str]] = defaultdict(list)
+    for pid, condition in s.execute(q):
+        plans[pid].append(condition)
+    return plans
+
+
+def _published_array(
+    s: Session, info: EpisodeInfo, field: str, arr: np.ndarray | None, n: int
+) -> np.ndarray:
+    """One episode's ``n`` rows for a recording file; a step without the measurement (the pose
+    tracker lost the person) is a row of NaN, which the file holds as ``nan``."""
+    if arr is not None:
+        return arr
+    ncols = (fmt.RECORDING_FILES | fmt.EXTRA_RECORDING_FILES)[fmt.FIELD_TO_FILE[field]][0]
+    out = np.full((n, ncols), np.nan)
+    for t, cell in s.execute(
+        select(Step.t, getattr(Step, field)).where(Step.episode_id == info.id).order_by(Step.t)
+    ):
+        if cell is not None and 0 <= t < n:
+            out[t] = np.asarray(cell, dtype=np.float64)
+    return out
+
+
+def _recording_folder(
+    db: Database,
+    z: _Zip,
+    folder: str,
+    eps: list[EpisodeInfo],
+    ratings: Mapping[int, list[outcomes.RatingRow]],
+    reasons: Mapping[int, str] | None = None,
+) -> Iterator[bytes]:
+    """The five recording files of ``eps``, the platform's episodes.csv naming each episode,
+    and the ratings of those episodes (by their index in the files)."""
+    with db.read() as s:
+        arrays = load_step_arrays(s, [e.id for e in eps])
+        lengths = [len(cast(np.ndarray, arrays[e.id]["t"])) for e in eps]
+        files = {
+            name: [
+                _published_array(s, e, field, arrays[e.id][field], n)
+                for e, n in zip(eps, lengths, strict=True)
+            ]
+            for name, (_, field) in (fmt.RECORDING_FILES | fmt.EXTRA_RECORDING_FILES).items()
+        }
+    for name, recorded in files.items():
+        if name in fmt.EXTRA_RECORDING_FILES and all(np.isnan(a).all() for a in recorded):
+            continue  # never recorded in this folder (the published data's own episodes)
+        text = fmt.format_recording(recorded).encode()
+        yield z.add(f"{folder}/{name}", text, rows=text.count(b"\n"))
+    sidecar = [
+        {"episode_index": i, "episode_id": e.id, "participant": e.participant_code,
+         "section_position": e.section_position, "trial_position": e.trial_position,
+         "condition": e.condition, "block": e.block, "n_steps": n,
+         "step_period": e.step_period, "incomplete": e.incomplete, "excluded": e.excluded,
+         "excluded_reason": e.excluded_reason, "participant_excluded": e.participant_excluded,
+         "flags": ";".join(e.flags), "content_sha256": e.content_hash,
+         "left_out_reason": (reasons or {}).get(e.id), "mode_info": e.mode_info,
+         "source": e.source}
+        for i, (e, n) in enumerate(zip(eps, lengths, strict=True))
+    ]  # fmt: skip
+    yield z.add(
+        f"{folder}/{fmt.EPISODES_FILE}",
+        _table_bytes(PUBLISHED_EPISODE_COLUMNS, sidecar),
+        rows=len(sidecar),
+    )
+    rows = [
+        {**r.to_dict(), "episode_index": i}
+        for i, e in enumerate(eps)
+        for r in ratings.get(e.id, [])
+    ]
+    if rows:
+        yield z.add(
+            f"{folder}/{fmt.RATINGS_FILE}",
+            _table_bytes(PUBLISHED_RATING_COLUMNS, rows),
+            rows=len(rows),
+        )
+
+
+def _participant_rows(s: Session, study_id: int) -> list[dict[str, Any]]:
+    q = (
+        select(Participant, StudySession)
+        .join(StudySession, StudySession.participant_id == Participant.id)
+        .where(StudySession.study_id == study_id)
+        .order_by(StudySession.id)
+    )
+    return [
+        {"participant": p.code, "participant_excluded": p.excluded,
+         "participant_excluded_reason": p.excluded_reason, "session_status": sess.status,
+         "participant_index": sess.participant_index, "consent_version": sess.consent_version}
+        for p, sess in s.execute(q).tuples()
+    ]  # fmt: skip
+
+
 def _published(
-    db: Database, study_id: int, kind: str, config: dict[str, Any]
+    db: Database, study: dict[str, Any], include_demographics: bool = False
 ) -> Iterator[bytes | _Zip]:
+    """The authors' layout for the study's experiment, with the platform's additions: per
+    folder episodes.csv and the ratings, per subject the questionnaire answers, at the root
+    ``left_out/`` (the recordings the layout has no place for), participants.csv and
+    study.json, so that the export re-imports as the study it was."""
     z = _Zip()
     yield z
+    study_id, kind, config = study["id"], study["kind"], study["config"]
     root = _EXPERIMENT[kind]
     with db.read() as s:
-        infos = [i for i in list_episodes(s, study_id=study_id)[0] if not i.incomplete]
+        infos, left = _one_per_trial(list_episodes(s, study_id=study_id)[0])
+        plans = _planned_sections(s, study_id)
+        participants = _participant_rows(s, study_id)
+    z.left_out = [
+        {"episode_id": i.id, "participant": i.participant_code, "condition": i.condition,
+         "section_position": i.section_position, "trial_position": i.trial_position,
+         "reason": why, "folder": LEFT_OUT_FOLDER}
+        for i, why in left
+    ]  # fmt: skip
     numbers = _subject_numbers(infos)
     # Group episode ids by recording folder; one folder's arrays are in memory at a time.
     folders: dict[str, list[EpisodeInfo]] = defaultdict(list)
@@ -265,40 +472,28 @@ def _published(
     subject_folder: dict[str, str] = {}
     for folder, eps in sorted(folders.items()):
         eps.sort(key=lambda x: (x.section_position, x.trial_position, x.id))
-        with db.read() as s:
-            arrays = load_step_arrays(s, [e.id for e in eps])
-        for name, (_, field) in fmt.RECORDING_FILES.items():
-            # An array that is None (not recorded at every step) fails in format_recording.
-            recorded = [cast(np.ndarray, arrays[e.id][field]) for e in eps]
-            text = fmt.format_recording(recorded).encode()
-            yield z.add(f"{folder}/{name}", text, rows=text.count(b"\n"))
-        # The outcome beside the trajectories: each rating names its episode by its index in
-        # this folder's files.
-        rows = [
-            {**r.to_dict(), "episode_index": i}
-            for i, e in enumerate(eps)
-            for r in ratings.get(e.id, [])
-        ]
-        if rows:
-            yield z.add(
-                f"{folder}/{fmt.RATINGS_FILE}",
-                _table_bytes(PUBLISHED_RATING_COLUMNS, rows),
-                rows=len(rows),
-            )
+        yield from _recording_folder(db, z, folder, eps, ratings)
         code = eps[0].participant_code
         # RBF and evaluation folders sit in the subject's folder; HBF ones are the subject's.
         subject_folder.setdefault(
             code, folder if kind == "hbf_collection" else folder.rsplit("/", 1)[0]
         )
+    if left:
+        reasons = {i.id: why for i, why in left}
+        yield from _recording_folder(db, z, LEFT_OUT_FOLDER, [i for i, _ in left], ratings, reasons)
     for code, code_answers in sorted(answers.items()):
-        if code in subject_folder:
-            data = _table_bytes(PUBLISHED_ANSWER_COLUMNS, [a.to_dict() for a in code_answers])
-            yield z.add(
-                f"{subject_folder[code]}/{fmt.QUESTIONNAIRE_FILE}", data, rows=len(code_answers)
-            )
-    for name, order_rows in _order_lists(kind, infos, numbers, config).items():
+        # A participant with no recording in the layout keeps the answers at the root.
+        where = subject_folder.get(code, f"{LEFT_OUT_FOLDER}/{code}")
+        data = _table_bytes(PUBLISHED_ANSWER_COLUMNS, [a.to_dict() for a in code_answers])
+        yield z.add(f"{where}/{fmt.QUESTIONNAIRE_FILE}", data, rows=len(code_answers))
+    for name, order_rows in _order_lists(kind, plans, numbers, config).items():
         text = fmt.format_int_table(order_rows).encode()
         yield z.add(f"{root}/{name}.csv", text, rows=len(order_rows))
+    yield z.add(
+        PARTICIPANTS_FILE, _table_bytes(PUBLISHED_PARTICIPANT_COLUMNS, participants),
+        rows=len(participants),
+    )  # fmt: skip
+    yield z.add("study.json", json.dumps(study, indent=2, sort_keys=True).encode(), rows=1)
 
 
 def _folder(root: str, kind: str, info: EpisodeInfo, number: int | None) -> str:
@@ -313,41 +508,55 @@ def _folder(root: str, kind: str, info: EpisodeInfo, number: int | None) -> str:
     return f"{root}/{subject}/{_EVAL_FOLDER[cond]}"
 
 
+N_FACTORS = 6  # factor folders of the published layout (RBF-1..RBF-6)
+
+
 def _order_lists(
-    kind: str, infos: list[EpisodeInfo], numbers: dict[int, int], config: dict[str, Any]
+    kind: str, plans: dict[int, list[str]], numbers: dict[int, int], config: dict[str, Any]
 ) -> dict[str, list[list[int]]]:
-    """Orders derived from the stored sections; rows of planned but absent participants are
-    kept from the study's published order lists so that the files stay as they were."""
+    """Orders of the planned sections of every participant in the layout (a skipped or
+    unreached run keeps its place); rows of planned but absent participants are kept from the
+    study's published order lists so that the files stay as they were.
+
+    A study with fewer candidate RBFs has no run of the others: their factors follow in id
+    order with the pair (normal, diversion), as the layout needs a full row."""
     published = config.get("published_orders") or {}
-    by_participant: dict[int, list[EpisodeInfo]] = defaultdict(list)
-    for info in infos:
-        by_participant[numbers[info.participant_id]].append(info)
     if kind == "rbf_interpretation":
         factor_rows: dict[int, list[int]] = {}
         mode_rows: dict[int, list[int]] = {}
-        for number, eps in by_participant.items():
-            eps = sorted(eps, key=lambda e: e.section_position)
-            factors: list[int] = []
-            modes = [0] * 12
-            seen: dict[int, int] = {}
-            for e in eps:
-                mode, rbf = e.condition.split(":")
-                k = fmt.rbf_to_factor_folder(rbf)
-                if k not in seen:
-                    factors.append(k)
-                    seen[k] = 0
-                modes[2 * k + seen[k]] = fmt.MODE_NAME_TO_CODE[mode]
-                seen[k] += 1
-            factor_rows[number], mode_rows[number] = factors, modes
+        for pid, conditions in plans.items():
+            if pid not in numbers:
+                continue
+            runs: dict[int, list[int]] = {}
+            for cond in conditions:
+                mode, rbf = cond.split(":")
+                runs.setdefault(fmt.rbf_to_factor_folder(rbf), []).append(
+                    fmt.MODE_NAME_TO_CODE[mode]
+                )
+            factors = [*runs, *(k for k in range(N_FACTORS) if k not in runs)]
+            modes: list[int] = []
+            for k in range(N_FACTORS):
+                pair = runs.get(k, [0, 1])
+                if sorted(pair) != [0, 1]:
+                    raise ValueError(
+                        f"participant {pid}: factor {k} has the runs {pair}, not one normal "
+                        "and one diversion run: the published layout cannot hold it"
+                    )
+                modes += pair
+            factor_rows[numbers[pid]], mode_rows[numbers[pid]] = factors, modes
         return {
             "factor_orders_list": _merge(published.get("factor_orders_list"), factor_rows),
             "mode_orders_list": _merge(published.get("mode_orders_list"), mode_rows),
         }
     if kind == "evaluation":
-        rows = {}
-        for number, eps in by_participant.items():
-            eps = sorted(eps, key=lambda e: e.section_position)
-            rows[number] = [fmt.CONDITION_TO_BASELINE_CODE[e.condition] for e in eps]
+        rows: dict[int, list[int]] = {}
+        for pid, conditions in plans.items():
+            if pid not in numbers:
+                continue
+            codes = [fmt.CONDITION_TO_BASELINE_CODE[c] for c in conditions]
+            rows[numbers[pid]] = codes + [
+                c for c in sorted(fmt.BASELINE_CODE_TO_CONDITION) if c not in codes
+            ]
         return {"baseline_orders_list": _merge(published.get("baseline_orders_list"), rows)}
     return {}
 
@@ -575,7 +784,10 @@ def _sessions_and_trials(
         .where(StudySession.study_id == study_id)
         .order_by(StudySession.id)
     )
-    for sess, p in s.execute(q).all():
+    rows = s.execute(q).all()
+    # The e-stops, releases and controller losses each session went through (its audit).
+    told = incidents.session_incidents(s, [sess.id for sess, _ in rows])
+    for sess, p in rows:
         sections = list(
             s.scalars(
                 select(Section).where(Section.session_id == sess.id).order_by(Section.position)
@@ -606,6 +818,7 @@ def _sessions_and_trials(
                 "actual_order": " > ".join(sec.condition for sec in actual),
                 "participant_excluded": p.excluded,
                 "participant_excluded_reason": p.excluded_reason,
+                **told[sess.id],
             }
         )  # fmt: skip
         for sec in sections:

@@ -14,6 +14,7 @@ from typing import Any
 
 from sqlalchemy import select
 
+from app.services import incidents
 from app.services.errors import NotFound
 from app.storage.audit import as_utc
 from app.storage.db import Database
@@ -36,7 +37,40 @@ ACTION_LABELS = {
     "session_finish": "session finished",
     "tablet_paired": "tablet paired",
     "tablet_revoked": "tablet link revoked",
+    # The interruptions (app.services.incidents, the controller's own for its live page).
+    "estop": "e-stop pressed",
+    "estop_release": "e-stop released",
+    "controller_lost": "controller not reachable",
+    "controller_back": "controller reachable again",
+    "controller_restarted": "controller restarted",
 }
+# An interruption's end, and the event that began it: its "lasted" is the time between.
+_ENDS = {"estop_release": "estop", "controller_back": "controller_lost"}
+
+
+def _incident(action: str, actor: str, details: dict[str, Any]) -> tuple[str, str]:
+    """An interruption's label and its details in words: who, from where, what it cut."""
+    what = ACTION_LABELS[action]
+    if action == "controller_back" and details.get("restarted"):
+        what = "controller restarted"
+    notes: list[str] = []
+    if action in ("estop", "estop_release"):
+        where = details.get("client") or ""
+        if details.get("page"):
+            where = f"{where} ({details['page']})".strip()
+        notes.append(f"by {actor}" + (f" from {where}" if where else ""))
+        if details.get("via") and details["via"] != "web app":
+            notes.append(f"on the {details['via']}")
+        if details.get("trial"):
+            notes.append(f"during trial {details['trial']}")
+        if details.get("episode_id") is not None:
+            notes.append(f"episode #{details['episode_id']} stopped (incomplete)")
+    elif action == "controller_lost" and details.get("error"):
+        notes.append(str(details["error"]))
+    elif action == "controller_restarted":
+        cut = details.get("episodes_cut_off") or []
+        notes += [f"episode #{e} cut off (incomplete)" for e in cut]
+    return what, ", ".join(notes)
 
 
 @dataclass(frozen=True)
@@ -78,13 +112,18 @@ def _episode_item(
     start = as_utc(ep.created_at)
     end = as_utc(ep.ended_at) if ep.ended_at else None
     notes = [f"#{ep.id}", f"section {sec_pos} ({condition})", f"trial {trial_pos}"]
+    flags = ep.flags or []
     if ep.incomplete and end is not None:
-        notes.append("incomplete")
+        notes.append("incomplete: stopped by the e-stop" if "estopped" in flags else "incomplete")
     if ep.excluded:
         notes.append(f"excluded: {ep.excluded_reason or 'no reason given'}")
     if end is None:
-        # Imported episodes were recorded elsewhere and carry no end time.
-        notes.append("imported" if ep.source else "still recording")
+        # Imported episodes were recorded elsewhere and carry no end time; the controller's
+        # own ones have none while recording, or when the controller was lost meanwhile.
+        if ep.source and not ep.source.startswith("controller"):
+            notes.append("imported")
+        elif ep.incomplete:
+            notes.append("still recording, or cut off (incomplete)")
     length = (end - start).total_seconds() if end else ep.n_steps * ep.step_period or None
     return start, "episode recorded", ", ".join(notes), length
 
@@ -129,6 +168,7 @@ def session_timeline(db: Database, session_id: int) -> Timeline:
         }
         anchored: list[tuple[datetime, str, str, float | None]] = []
         pause_start: datetime | None = None
+        began: dict[str, datetime] = {}
         for ev in s.scalars(
             select(AuditEvent)
             .where(AuditEvent.target == f"session:{session_id}")
@@ -150,6 +190,15 @@ def session_timeline(db: Database, session_id: int) -> Timeline:
                 continue  # (pairing revokes the links before it, often none)
             at = as_utc(ev.at)
             duration: float | None = None
+            if ev.action in incidents.ACTIONS:
+                if ev.action in _ENDS.values():
+                    began.setdefault(ev.action, at)
+                start = began.pop(_ENDS[ev.action], None) if ev.action in _ENDS else None
+                if start is not None:
+                    duration = max(0.0, (at - start).total_seconds())
+                what, text = _incident(ev.action, ev.actor, details)
+                anchored.append((at, what, text, duration))
+                continue
             if ev.action == "session_pause":
                 pause_start = at
             elif ev.action == "session_resume" and pause_start is not None:

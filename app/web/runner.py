@@ -12,17 +12,27 @@ from fastapi import APIRouter, Form, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import HTMLResponse, RedirectResponse, Response, StreamingResponse
 from pydantic import BaseModel, Field, ValidationError
+from sqlalchemy import func, select
 
 from app import signing
 from app.domain import session_flow as flow
 from app.domain.questionnaires import BLOCKS
-from app.domain.study import DEFAULT_RATING_ANCHORS, DEFAULT_RATING_QUESTION, StudyConfig
+from app.domain.study import (
+    DEFAULT_RATING_ANCHORS,
+    DEFAULT_RATING_QUESTION,
+    R_DIV_MAX,
+    R_DIV_MIN,
+    STORED,
+    StudyConfig,
+    r_div_problem,
+)
 from app.services import access, bc_training, exclusions, incidents, recording, runner
 from app.services.controller_client import ControllerClient
-from app.storage.estop import describe as describe_session
 from app.services.errors import Conflict
+from app.storage.estop import describe as describe_session
+from app.storage.models import Study
 from app.web.deps import DbDep, UserDep
-from app.web.errors import ErrorOut
+from app.web.errors import ErrorOut, error_page, in_words
 from app.web.pages import templates
 
 router = APIRouter()
@@ -414,20 +424,6 @@ def _forward(request: Request, path: str, payload: Any = None) -> Any:
     return out
 
 
-# The controller's own answers are relayed as they are: their shape is the controller's.
-@router.post(
-    "/api/controller/estop",
-    tags=["api"],
-    response_model=dict[str, Any],
-    responses=CONTROLLER_DOWN,
-)
-def estop(request: Request, db: DbDep, user: UserDep, body: EstopIn | None = None) -> Any:
-    out = _forward(request, "/estop")  # first: the robot stops before anything is written
-    client, page = _where_from(request, body.page if body else None)
-    episode_id = out.get("episode_id") if isinstance(out, dict) else None
-    incidents.estop_pressed(
-        db, user.username, episode_id, body.session_id if body else None, client, page
-    )
 # The app sends no Referer (Referrer-Policy: no-referrer): its pages name themselves.
 PAGE = Field(None, max_length=200, description="the page it was pressed on (path), for the audit")
 
@@ -476,14 +472,39 @@ def _where_from(request: Request, page: str | None) -> tuple[str | None, str | N
     return client, page
 
 
+# The controller's own answers are relayed as they are: their shape is the controller's.
+@router.post(
+    "/api/controller/estop",
+    tags=["api"],
+    response_model=dict[str, Any],
+    responses=CONTROLLER_DOWN,
+)
+def estop(request: Request, db: DbDep, user: UserDep, body: EstopIn | None = None) -> Any:
+    out = _forward(request, "/estop")  # first: the robot stops before anything is written
+    client, page = _where_from(request, body.page if body else None)
+    episode_id = out.get("episode_id") if isinstance(out, dict) else None
+    incidents.estop_pressed(
+        db, user.username, episode_id, body.session_id if body else None, client, page
+    )
     return out
+
+
+@router.get(
+    "/api/controller/estop/session",
+    tags=["api"],
+    response_model=EstopConcern,
+)
+def estop_session(db: DbDep, user: UserDep) -> dict[str, Any]:
+    """Which session the engaged e-stop concerns: what its release must confirm."""
+    label = incidents.concerned(db)
+    return {"session": label, "describe": describe_session(label) if label else None}
 
 
 @router.post(
     "/api/controller/estop/release",
     tags=["api"],
     response_model=dict[str, Any],
-    responses=CONTROLLER_DOWN,
+    responses=CONTROLLER_DOWN | {409: {"model": ErrorOut}},
 )
 def estop_release(request: Request, db: DbDep, user: UserDep, body: ReleaseIn | None = None) -> Any:
     """409 unless ``confirm_session_id`` names the session the engaged e-stop concerns (none
@@ -499,17 +520,6 @@ def estop_release(request: Request, db: DbDep, user: UserDep, body: ReleaseIn | 
     client, page = _where_from(request, body.page if body else None)
     incidents.estop_released(db, user.username, client, page, confirm)
     return out
-@router.get(
-    "/api/controller/estop/session",
-    tags=["api"],
-    response_model=EstopConcern,
-)
-def estop_session(db: DbDep, user: UserDep) -> dict[str, Any]:
-    """Which session the engaged e-stop concerns: what its release must confirm."""
-    label = incidents.concerned(db)
-    return {"session": label, "describe": describe_session(label) if label else None}
-
-
 
 
 @router.post(
@@ -525,7 +535,7 @@ def stop(request: Request, db: DbDep, user: UserDep) -> Any:
     "/api/controller/state",
     tags=["api"],
     response_model=dict[str, Any],
-    responses=CONTROLLER_DOWN | {409: {"model": ErrorOut}},
+    responses=CONTROLLER_DOWN,
 )
 def controller_state(request: Request) -> Any:
     try:
@@ -546,9 +556,17 @@ async def controller_live(
     """``session_id``: the session page's stream; the controller out of reach while that
     session runs, and back again (restarted or not), goes into its story (its audit)."""
     client = _client(request)
+    if session_id is not None:
+        access.require_session(db, user, session_id, "viewer")
+    actor = user.username
 
     async def relay():
+        boot: str | None = None
         try:
+            if session_id is not None:
+                st = await run_in_threadpool(lambda: client.get("/state", timeout=2).json())
+                boot = st.get("boot_id") if isinstance(st, dict) else None
+                await run_in_threadpool(incidents.controller_reached, db, session_id, boot, actor)
             async with client.stream("/live") as r:
                 async for chunk in r.aiter_bytes():
                     if await request.is_disconnected():
@@ -560,17 +578,9 @@ async def controller_live(
                     incidents.controller_lost, db, session_id, boot, str(e), actor
                 )
             yield f"event: error\ndata: controller unreachable: {e}\n\n".encode()
-    if session_id is not None:
-        access.require_session(db, user, session_id, "viewer")
-    actor = user.username
 
     return StreamingResponse(relay(), media_type="text/event-stream")
-        boot: str | None = None
 
-            if session_id is not None:
-                st = await run_in_threadpool(lambda: client.get("/state", timeout=2).json())
-                boot = st.get("boot_id") if isinstance(st, dict) else None
-                await run_in_threadpool(incidents.controller_reached, db, session_id, boot, actor)
 
 # -- pages ----------------------------------------------------------------------------------
 
@@ -611,6 +621,17 @@ FIELDS_OF_KIND = {
 }  # fmt: skip
 # A StudyConfig field's error shown next to the form field that sets it.
 CONFIG_FIELD = {"models": "natural_model", "rating_anchors": "rating_anchor_1", "task": "kind"}
+# How an error sentence names each field of the form (as its label on the page reads).
+FORM_LABELS = {
+    "name": "The study's name", "kind": "The template",
+    "r_div": "The diversion ratio r_div", "order_design": "The counterbalancing",
+    "master_seed": "The master seed", "natural_trials": "The number of natural trials",
+    "evaluation_trials": "The number of trials per section",
+    "natural_model": "The natural BC model", "guided_model": "The guided BC model",
+    "consent_text": "The consent text", "rating_question": "The rating question",
+    **{f: f"The label of point {i}" for i, f in enumerate(ANCHOR_FIELDS, start=1)},
+    "questionnaires": "The questionnaire",
+}  # fmt: skip
 
 
 def _values_of(study: dict[str, Any]) -> dict[str, Any]:
@@ -652,6 +673,7 @@ def _study_form(
             "blocks": list(BLOCKS.values()),
             "study": study,
             "fields_of_kind": {k: sorted(v) for k, v in FIELDS_OF_KIND.items()},
+            "r_div_range": (R_DIV_MIN, R_DIV_MAX),
         },
         status_code=status or (422 if errors else 200),
     )
@@ -686,14 +708,21 @@ def _design_from_form(
     values: dict[str, Any], errors: dict[str, str], base: StudyConfig | None = None
 ) -> StudyConfig | None:
     """The form's design as a StudyConfig over ``base`` (an edited study's own: what the form
-    does not show stays as it was), or None with ``errors`` filled in by field."""
+    does not show stays as it was), or None with ``errors`` filled in by field.
+
+    Every field is checked in one pass, so the page names every problem at once (an empty
+    name does not hide a wrong ratio): a field that cannot be read keeps the base's value while
+    the others are validated, and each error is a sentence naming its field and what it allows.
+    """
     kind = values["kind"]
     if kind not in FIELDS_OF_KIND:
         errors["kind"] = "Choose one of the templates."
-        return None
-    mine = FIELDS_OF_KIND[kind]
-    if not values["name"].strip():
+    mine = FIELDS_OF_KIND.get(kind, set())
+    name = values["name"].strip()
+    if not name:
         errors["name"] = "Give the study a name."
+    elif len(name) > 200:
+        errors["name"] = f"The study's name is longer than 200 characters ({len(name)})."
     update: dict[str, Any] = {
         "order_design": values["order_design"],
         "questionnaires": values["questionnaires"],
@@ -702,20 +731,25 @@ def _design_from_form(
     seed = _parse_number(values["master_seed"], int, "a whole number", errors, "master_seed")
     if seed is not None and seed < 0:
         errors["master_seed"] = "The seed must be 0 or more."
-    update["master_seed"] = seed
+    elif seed is not None:
+        update["master_seed"] = seed
     for field, parse, what in (
         ("r_div", float, "a number"),
         ("natural_trials", int, "a whole number"),
         ("evaluation_trials", int, "a whole number"),
     ):
         if field in mine:
-            update[field] = _parse_number(values[field], parse, what, errors, field)
+            number = _parse_number(values[field], parse, what, errors, field)
+            if number is not None:
+                update[field] = number
     if "rating_question" in mine:
         update["rating_question"] = values["rating_question"]
         labels = [values[f].strip() for f in ANCHOR_FIELDS]
         for f, label in zip(ANCHOR_FIELDS, labels, strict=True):
             if not label:
                 errors[f] = "Give this point of the scale a label."
+            elif len(label) > 40:
+                errors[f] = f"{FORM_LABELS[f]} is longer than 40 characters ({len(label)})."
         update["rating_anchors"] = labels
     picked: dict[str, int] = {}
     if "natural_model" in mine:
@@ -726,18 +760,59 @@ def _design_from_form(
                 if mid is not None:
                     picked[slot] = mid
     update["models"] = picked
-    if errors:
-        return None
-    fields = {**(base or StudyConfig()).model_dump(), **update}
+    start = (base or StudyConfig()).model_dump()
+    if "r_div" not in mine and r_div_problem(start["r_div"]) is not None:
+        # A template that never reads r_div, saved before its range existed: its value has
+        # no effect, and the field is hidden, so it cannot be corrected there.
+        start["r_div"] = StudyConfig.model_fields["r_div"].default
     try:
-        return StudyConfig.model_validate(fields)
+        cfg = StudyConfig.model_validate({**start, **update})
     except ValidationError as e:
         for err in e.errors():
-            loc = str(err["loc"][0]) if err.get("loc") else "name"
+            loc = str(err["loc"][0]) if err.get("loc") else "design"
             field = CONFIG_FIELD.get(loc, loc)
-            field = field if field in NEW_STUDY_DEFAULTS else "name"
-            errors.setdefault(field, str(err.get("msg", "not valid")).removeprefix("Value error, "))
+            if loc == "rating_anchors" and any(f in errors for f in ANCHOR_FIELDS):
+                continue  # said beside the label it is about, above
+            if field not in NEW_STUDY_DEFAULTS:
+                # A value the form does not show (an edited study's own): say which.
+                message = in_words(err, f"The design's {loc.replace('_', ' ')}")
+                errors["design"] = " ".join(x for x in (errors.get("design"), message) if x)
+                continue
+            errors.setdefault(field, in_words(err, FORM_LABELS.get(field)))
         return None
+    return None if errors else cfg
+
+
+def _form_refusals(
+    db: DbDep, values: dict[str, Any], base: StudyConfig | None, study_id: int | None
+) -> dict[str, str]:
+    """What saving would refuse beyond the form's own checks (a name in use, an evaluation
+    study's BC models), by field: asked while other fields are wrong too, so that the page
+    shows these beside the rest instead of after they are corrected."""
+    out: dict[str, str] = {}
+    name = values["name"].strip()
+    if name:
+        with db.read() as s:
+            taken = s.scalar(
+                select(Study.id).where(
+                    func.lower(Study.name) == name.lower(),
+                    Study.id != (study_id if study_id is not None else -1),
+                )
+            )
+        if taken is not None:
+            out["name"] = f"A study named “{name}” already exists: choose another."
+    kind = values["kind"]
+    if kind == "evaluation":
+        picked: dict[str, int] = {}
+        for slot in runner.POLICY_SLOTS:
+            raw = values[f"{slot}_model"].strip()
+            if raw.isdigit():
+                picked[slot] = int(raw)
+        cfg = (base or StudyConfig()).model_copy(update={"models": picked})
+        with db.read() as s:
+            problems = runner.design_problems(s, kind, cfg, complete=True)
+        out.update({f: m for f, m in problems.items() if f in ("natural_model", "guided_model")})
+    return out
 
 
 def _refused_fields(e: runner.DesignInvalid, errors: dict[str, str]) -> None:
@@ -754,7 +829,8 @@ async def new_study(request: Request, db: DbDep, user: UserDep) -> Response:
     errors: dict[str, str] = {}
     cfg = _design_from_form(values, errors)
     if cfg is None:
-        return _study_form(request, db, user, values, errors)
+        refused = await run_in_threadpool(_form_refusals, db, values, None, None)
+        return _study_form(request, db, user, values, {**refused, **errors})
     try:
         sid = await run_in_threadpool(
             runner.create_study, db, values["name"].strip(), values["kind"], cfg,
@@ -794,8 +870,11 @@ async def edit_study(request: Request, study_id: int, db: DbDep, user: UserDep) 
         return page
     values = await _form_values(request)
     errors: dict[str, str] = {}
-    cfg = _design_from_form(values, errors, StudyConfig.model_validate(study["config"]))
+    base = StudyConfig.model_validate(study["config"], context=STORED)
+    cfg = _design_from_form(values, errors, base)
     if cfg is None:
+        refused = await run_in_threadpool(_form_refusals, db, values, base, study_id)
+        errors = {**refused, **errors}
         return _study_form(request, db, user, values, errors, study=study)
     try:
         await run_in_threadpool(
@@ -845,19 +924,29 @@ def unarchive_study_form(study_id: int, db: DbDep, user: UserDep) -> RedirectRes
     "/studies/{study_id}/participants", response_class=RedirectResponse, include_in_schema=False
 )
 def add_participant_form(
+    request: Request,
     study_id: int,
     db: DbDep,
     user: UserDep,
     age_band: str = Form(""),
     gender: str = Form(""),
     robot_experience: str = Form(""),
-) -> RedirectResponse:
+) -> Response:
     demo = {
-        "age_band": age_band or None,
-        "gender": gender or None,
-        "robot_experience": robot_experience or None,
+        "age_band": age_band.strip() or None,
+        "gender": gender.strip() or None,
+        "robot_experience": robot_experience.strip() or None,
     }
     access.require(db, user, study_id, "experimenter")
+    try:
+        # The JSON route's limits, for the form too (its columns hold no more).
+        NewParticipant.model_validate(demo)
+    except ValidationError as e:
+        labels = {"age_band": "The age band", "gender": "Gender",
+                  "robot_experience": "Robot experience"}  # fmt: skip
+        return error_page(
+            request, 422, [in_words(err, labels.get(str(err["loc"][0]))) for err in e.errors()]
+        )
     out = runner.add_participant(db, study_id, demo, user.username)
     return RedirectResponse(f"/sessions/{out['session_id']}", status_code=303)
 
