@@ -35,7 +35,7 @@ const showError = async (r) => {
   const err = await r.json().catch(() => ({detail: r.statusText}));
   const field = (e) => (e.loc || []).find((x) => typeof x === 'string' && x !== 'body') || '';
   const errs = err.errors || [];
-  const placed = errs.filter((e) => fieldError(field(e), e.msg));
+  const placed = errs.filter((e) => fieldError(field(e), e.message || e.msg));
   if (errs.length && placed.length === errs.length) return;
   const p = document.getElementById('train-error'); p.hidden = false; p.textContent = err.detail;
 };

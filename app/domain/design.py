@@ -15,7 +15,7 @@ from typing import Any
 
 from app.domain.diversion import DIVERSIONS
 from app.domain.questionnaires import get_block
-from app.domain.study import StudyConfig
+from app.domain.study import STORED, StudyConfig
 from app.domain.tasks import Task, get_task
 
 KIND_LABELS = {
@@ -174,7 +174,11 @@ def design_view(kind: str, config: StudyConfig | Mapping[str, Any] | None) -> De
     """The design of a study of ``kind`` with ``config`` (a study row's stored JSON or the
     typed config; a config stored before a field existed reads as its default, as the runner
     reads it)."""
-    cfg = config if isinstance(config, StudyConfig) else StudyConfig.model_validate(config or {})
+    cfg = (
+        config
+        if isinstance(config, StudyConfig)
+        else StudyConfig.model_validate(config or {}, context=STORED)
+    )
     task = _task(cfg.task)
     sections = _sections(kind, cfg, task)
     blocks = []

@@ -9,7 +9,7 @@ from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator
 
 from app.domain.tasks import FISTBUMP
 
@@ -35,6 +35,41 @@ DEFAULT_RATING_ANCHORS = ("very poor", "poor", "fair", "good", "excellent")
 PAPER_CONSENT_VERSION = "v1"
 
 
+# The diversion ratios a study may choose: the range in which every fist-bump RBF's diversion
+# (app.domain.diversion) realises the ratio it is asked for. Measured on the published
+# Wizard-of-Oz and normal runs (105 streams of 60 steps), each transform replayed at a range of
+# r_div and the RBF measured on both streams:
+# * Below 0.2 the diversion mostly does nothing. RBF-1 and RBF-6 shift the robot's reach or
+#   withdrawal by whole control steps, round(r_div · |φ_nor|), and the published |φ_nor| are
+#   1-4 steps (median 1 for RBF-1, 3 for RBF-6): at r_div = 0.1 the shift is zero in 98% (RBF-1)
+#   and 84% (RBF-6) of the episodes, so the "diversion" run is the normal run.
+# * Above 0.8 the diversion stops being the one the study states. RBF-2 replays the reach at
+#   rate 1 − r_div: the slowed reach does not end within the episode (its speed is undefined
+#   there) in 4 of 105 streams at 0.75, 12 at 0.8 and 48 at 0.9, where the measured ratio falls
+#   to 0.83 (0.75 and 0.8 realise 0.750 and 0.799); at 1 the reach would stop and the transform
+#   refuses to run. RBF-4 scales the hip motion by 1 − r_div: 1
+#   removes it, more reverses it (r_div = 1.5 realises 0.5). RBF-3 and RBF-5 are bounded by the
+#   joint limits only, and realise every ratio of the range.
+# The published design, 0.5, lies in the middle. A study stored before the range existed loads
+# with its own value (validation context STORED) and must be brought into it when edited.
+R_DIV_MIN = 0.2
+R_DIV_MAX = 0.8
+# model_validate(..., context=STORED): a configuration read back from the database, not input.
+STORED: dict[str, bool] = {"stored": True}
+
+
+def r_div_problem(value: float) -> str | None:
+    """Why ``value`` is not a usable diversion ratio, in words; None when it is."""
+    if R_DIV_MIN <= value <= R_DIV_MAX:
+        return None
+    return (
+        f"the diversion ratio r_div must be between {R_DIV_MIN:g} and {R_DIV_MAX:g}, not "
+        f"{value:g}: below {R_DIV_MIN:g} the reach and withdrawal delays (RBF-1, RBF-6) round "
+        f"to no delay at all in most episodes; above {R_DIV_MAX:g} the slowed reach (RBF-2) no "
+        "longer ends within an episode and the scaled hip motion (RBF-4) vanishes or reverses"
+    )
+
+
 class StudyConfig(BaseModel):
     """What a study fixes before its first session. Stored as JSON on the study row."""
 
@@ -44,7 +79,17 @@ class StudyConfig(BaseModel):
     task: str = FISTBUMP.name
     candidate_hbfs: list[str] = Field(default_factory=lambda: [f.id for f in FISTBUMP.hbfs])
     candidate_rbfs: list[str] = Field(default_factory=lambda: [f.id for f in FISTBUMP.rbfs])
-    r_div: float = Field(0.5, gt=0, le=10, description="divergence ratio |φ_nor − φ_div| / |φ_nor|")
+    r_div: float = Field(
+        0.5,
+        gt=0,
+        le=10,
+        description=(
+            "diversion ratio r_div = |φ_nor − φ_div| / |φ_nor| of the RBF interpretation's "
+            f"diversion runs, from {R_DIV_MIN:g} to {R_DIV_MAX:g} (the range in which every "
+            "RBF's diversion realises it); the published design uses 0.5"
+        ),
+        json_schema_extra={"minimum": R_DIV_MIN, "maximum": R_DIV_MAX},
+    )
     steps: int = Field(FISTBUMP.steps, ge=2, le=10000, description="T, steps per episode")
     window: int = Field(FISTBUMP.window, ge=1, le=1000, description="w, pose steps in a BC state")
     step_period: float = Field(
@@ -68,6 +113,15 @@ class StudyConfig(BaseModel):
     consent_text: str = Field("", max_length=10000)
     rating_question: str = Field(DEFAULT_RATING_QUESTION, min_length=1, max_length=300)
     rating_anchors: list[str] = Field(default_factory=lambda: list(DEFAULT_RATING_ANCHORS))
+
+    @field_validator("r_div")
+    @classmethod
+    def _r_div(cls, v: float, info: ValidationInfo) -> float:
+        # The field's bounds (0, 10] are what may be stored; a new design must lie in the
+        # range the diversions realise. A stored one outside it still loads (R_DIV_MIN).
+        if not (info.context or {}).get("stored") and (why := r_div_problem(v)) is not None:
+            raise ValueError(why)
+        return v
 
     @field_validator("consent_text")
     @classmethod

@@ -21,6 +21,7 @@ from app.domain.study import (
     CONDITIONS_BY_KIND,
     PAPER_CONSENT_VERSION,
     StudyConfig,
+    STORED,
     StudyKind,
     validate_condition,
 )
@@ -344,7 +345,8 @@ def set_archived(db: Database, study_id: int, archived: bool, actor: str) -> dic
 
 
 def _config(study: Study) -> StudyConfig:
-    return StudyConfig.model_validate(study.config or {})
+    # STORED: a design saved before r_div's range existed still loads.
+    return StudyConfig.model_validate(study.config or {}, context=STORED)
 
 
 def _kind(study: Study) -> StudyKind:

@@ -34,7 +34,7 @@ from sqlalchemy.orm import Session
 from app.domain.questionnaires import get_block
 from app.domain.questionnaires import item as questionnaire_item
 from app.domain.session_flow import Action
-from app.domain.study import DEFAULT_RATING_QUESTION, StudyConfig
+from app.domain.study import DEFAULT_RATING_QUESTION, STORED, StudyConfig
 from app.services import runner
 from app.services.errors import Invalid, NotFound, ServiceError
 from app.services.ratings import RatingResult, latest_answer, submit_rating
@@ -227,7 +227,7 @@ def _rating_text(s: Session, session_id: int) -> dict[str, Any]:
     """The study's rating question and its scale's anchors, as the tablet shows them."""
     sess = s.get(StudySession, session_id)
     study = s.get(Study, sess.study_id) if sess else None
-    cfg = StudyConfig.model_validate((study.config if study else None) or {})
+    cfg = StudyConfig.model_validate((study.config if study else None) or {}, context=STORED)
     return {"question": cfg.rating_question, "anchors": cfg.anchors_by_value()}
 
 
@@ -366,7 +366,9 @@ def _state_in(s: Session, sid: int) -> dict[str, Any] | None:
     status = sess.status if sess else None
     study = s.get(Study, sess.study_id) if sess else None
     consented = sess is not None and sess.consented_at is not None
-    consent_text = StudyConfig.model_validate((study.config if study else None) or {}).consent_text
+    consent_text = StudyConfig.model_validate(
+        (study.config if study else None) or {}, context=STORED
+    ).consent_text
     if status in ("completed", "ended_early"):
         return {"open": False, "finished": True}
     if not consented and consent_text:

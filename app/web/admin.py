@@ -111,6 +111,12 @@ def _field_of(message: str) -> str:
     return "password" if message.startswith("password") else "username"
 
 
+def _said(e: Exception) -> str:
+    """An account refusal ("password: at least 10 characters") as a sentence."""
+    text = str(e)
+    return text[:1].upper() + text[1:] + ("" if text.endswith(".") else ".")
+
+
 @_admin.post("/admin/users", response_class=HTMLResponse, include_in_schema=False)
 def create_user_form(
     request: Request,
@@ -122,13 +128,23 @@ def create_user_form(
 ) -> Response:
     values = {"username": username, "role": role}
     errors: dict[str, str] = {}
+    # Every field checked before any is reported: a wrong role does not hide a weak password.
     if role not in ROLES:
         errors["role"] = f"Choose one of {', '.join(ROLES)}."
+    name = username.strip()
+    try:
+        name = accounts.normalise_username(name)
+    except accounts.AuthError as e:
+        errors["username"] = _said(e)
+    try:
+        accounts.check_password(password, name)
+    except accounts.AuthError as e:
+        errors["password"] = _said(e)
     try:
         if not errors:
-            accounts.create_user(db, username.strip(), password, role, user.username)
+            accounts.create_user(db, name, password, role, user.username)
     except accounts.AuthError as e:
-        errors[_field_of(str(e))] = str(e)
+        errors[_field_of(str(e))] = _said(e)
     if errors:
         return _users_page(request, db, user, values, errors)
     return RedirectResponse(

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Mapping
 from typing import Any
 
 from fastapi import FastAPI, Request, Response
@@ -34,6 +35,9 @@ class FieldError(BaseModel):
     msg: str
     type: str | None = None
     input: str | None = Field(None, description="repr of the rejected value, cut to 80 chars")
+    message: str | None = Field(
+        None, description="the problem as a sentence for a person, naming the field and its range"
+    )
 
 
 class ValidationErrorOut(BaseModel):
@@ -90,22 +94,72 @@ def wants_html(request: Request) -> bool:
     return "text/html" in request.headers.get("accept", "")
 
 
-def _field_sentence(e: dict[str, Any]) -> str:
-    """One validation problem in words (no Pydantic jargon)."""
+def _sentence(text: str) -> str:
+    text = text.strip()
+    text = text[:1].upper() + text[1:]
+    return text if text.endswith((".", "!", "?")) else text + "."
+
+
+def in_words(e: Mapping[str, Any], label: str | None = None) -> str:
+    """One Pydantic validation error as a sentence that names the field (``label``, else the
+    last part of its location) and what it allows, in place of Pydantic's own phrases
+    ("Input should be greater than 0"). A validator's own message (a ``ValueError`` the model
+    raises, already in words) is kept, without Pydantic's "Value error, " prefix."""
     loc = [str(x) for x in e.get("loc", ()) if x not in ("body", "query", "path", "form")]
-    field = loc[-1].replace("_", " ") if loc else "the request"
+    name = label or (loc[-1].replace("_", " ") if loc else "the request")
     got = e.get("input")
     kind = str(e.get("type") or "")
-    shown = f"“{got}”" if isinstance(got, str | int | float) else "the value given"
+    ctx = e.get("ctx") or {}
+    shown = f"“{got}”" if isinstance(got, str | int | float) and not isinstance(got, bool) else ""
+    is_text = isinstance(got, str) and kind.startswith("string_")
+    if kind in ("value_error", "assertion_error"):
+        return _sentence(str(e.get("msg", "")).removeprefix("Value error, ").removeprefix(
+            "Assertion failed, "))  # fmt: skip
     if kind.startswith("int_") or kind == "int_parsing":
-        return f"{field}: {shown} is not a whole number."
+        return _sentence(f"{name}: {shown or 'the value'} is not a whole number")
     if kind.startswith("float_"):
-        return f"{field}: {shown} is not a number."
+        return _sentence(f"{name}: {shown or 'the value'} is not a number")
     if kind == "missing":
-        return f"{field}: this is required."
+        return _sentence(f"{name} is required")
+    if kind == "greater_than":
+        return _sentence(
+            f"{name} must be more than {ctx.get('gt')}" + (f", not {got}" if shown else "")
+        )
+    if kind == "greater_than_equal":
+        return _sentence(
+            f"{name} must be {ctx.get('ge')} or more" + (f", not {got}" if shown else "")
+        )
+    if kind == "less_than":
+        return _sentence(
+            f"{name} must be less than {ctx.get('lt')}" + (f", not {got}" if shown else "")
+        )
+    if kind == "less_than_equal":
+        return _sentence(
+            f"{name} must be {ctx.get('le')} or less" + (f", not {got}" if shown else "")
+        )
+    if kind == "string_too_short" or (kind == "too_short" and is_text):
+        n = ctx.get("min_length", 1)
+        return _sentence(f"{name} is empty" if n == 1 else f"{name} needs at least {n} characters")
+    if kind == "string_too_long":
+        return _sentence(f"{name} is longer than {ctx.get('max_length')} characters")
     if kind == "too_short":
-        return f"{field}: give at least one value."
-    return f"{field}: {e.get('msg', 'not valid')}."
+        return _sentence(f"{name}: give at least {ctx.get('min_length', 1)} value(s)")
+    if kind == "too_long":
+        return _sentence(f"{name}: give at most {ctx.get('max_length')} value(s)")
+    if kind in ("literal_error", "enum"):
+        return _sentence(
+            f"{name} must be one of {ctx.get('expected')}" + (f", not {shown}" if shown else "")
+        )
+    if kind == "extra_forbidden":
+        return _sentence(f"{name} is not a field this takes")
+    if kind == "bool_parsing":
+        return _sentence(f"{name}: {shown or 'the value'} is not yes or no (true or false)")
+    return _sentence(f"{name}: {e.get('msg', 'not valid')}")
+
+
+def _field_sentence(e: dict[str, Any]) -> str:
+    """One validation problem in words (no Pydantic jargon), for the error page."""
+    return in_words(e)
 
 
 def _back(request: Request) -> tuple[str, str]:
@@ -190,7 +244,10 @@ def install(app: FastAPI) -> None:
             return error_page(request, status, [_field_sentence(e) for e in found])
         errors = []
         for e in exc.errors():
-            item = {"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type")}
+            # A validator's own message is already words: Pydantic's prefix is not.
+            msg = str(e.get("msg", "")).removeprefix("Value error, ")
+            item = {"loc": list(e.get("loc", ())), "msg": msg, "type": e.get("type"),
+                    "message": in_words(e)}  # fmt: skip
             if "input" in e:
                 item["input"] = repr(e["input"])[:80]
             errors.append(item)
