@@ -9,6 +9,7 @@ new-study form against a real server.
 from __future__ import annotations
 
 import re
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -281,6 +282,56 @@ def test_a_json_error_carries_a_sentence_the_bc_form_shows(imported_db, client_f
     assert by_field["seeds"] == "Seeds: give at least 1 value(s)."
     for message in by_field.values():
         _no_raw_phrases(message)
+
+
+# -- one name for diversion --------------------------------------------------------------------
+
+ROOT = Path(__file__).resolve().parents[1]
+# The one place a person reads FRAMEWORK.md's name for r_div: the form's help beside the field.
+DIVERGENCE_HELP = "(FRAMEWORK.md calls it the divergence ratio)"
+
+
+def _divergences(text: str) -> int:
+    return text.lower().count("divergen")
+
+
+def test_one_name_for_diversion_in_the_templates_and_scripts():
+    files = [*ROOT.glob("templates/**/*.html"), *ROOT.glob("static/**/*.js"),
+             *ROOT.glob("static/**/*.css")]  # fmt: skip
+    files = [p for p in files if "swagger" not in p.parts]  # the vendored Swagger UI
+    assert len(files) > 20
+    found = {str(p.relative_to(ROOT)): _divergences(p.read_text()) for p in files}
+    assert {p: n for p, n in found.items() if n} == {"templates/study_new.html": 1}
+    assert DIVERGENCE_HELP in (ROOT / "templates/study_new.html").read_text()
+
+
+def test_one_name_for_diversion_on_every_page_the_api_and_the_codebook(imported_db, client_for):
+    import io
+    import zipfile
+
+    client = client_for(imported_db)
+    with imported_db.read() as s:
+        rbf = s.scalar(select(Study.id).where(Study.kind == "rbf_interpretation"))
+    new = client.post("/api/studies", json={"name": "names", "kind": "rbf_interpretation"})
+    new = new.json()["id"]
+    session = client.post(f"/api/studies/{new}/participants", json={}).json()["session_id"]
+    help_pages = ("/studies/new", f"/studies/{new}/edit")
+    pages = ("/", f"/studies/{rbf}", f"/studies/{rbf}/results", f"/studies/{new}",
+             f"/studies/{new}/results", f"/sessions/{session}", "/openapi.json",
+             f"/api/studies/{rbf}/design", f"/api/studies/{new}/overview")  # fmt: skip
+    for path in pages:
+        r = client.get(path)
+        assert r.status_code == 200, path
+        assert _divergences(r.text) == 0, path
+    for path in help_pages:
+        text = client.get(path).text
+        assert _divergences(text) == 1 and DIVERGENCE_HELP in text, path
+        assert "Diversion ratio r_div" in text
+    r = client.get(f"/api/studies/{rbf}/export", params={"format": "csv"})
+    assert r.status_code == 200
+    with zipfile.ZipFile(io.BytesIO(r.content)) as z:
+        codebook = z.read("CODEBOOK.md").decode()
+    assert "diversion ratio r_div" in codebook and _divergences(codebook) == 0
 
 
 # -- Chromium -----------------------------------------------------------------------------------

@@ -180,7 +180,11 @@ TABLES: tuple[Table, ...] = (
                 "natural_bc, guided_bc",
             ),
             Col("rbf", "string", "the RBF of a normal/diversion run (RBF-k)"),
-            Col("r_div", "number", "diversion ratio of the study, for diversion runs"),
+            Col(
+                "r_div",
+                "number",
+                "diversion ratio r_div = |φ_nor − φ_div| / |φ_nor| of the study, for diversion runs",
+            ),
             Col(
                 "mode_info",
                 "string",
@@ -319,6 +323,12 @@ TABLES: tuple[Table, ...] = (
             ),
             Col(
                 "controller_restarts", "integer", "times the controller came back as a new process"
+            ),
+            Col(
+                "questionnaire_skipped_reason",
+                "string",
+                "why the session was finished with its questionnaire (partly) unanswered "
+                "(the experimenter's words; empty when it was answered)",
             ),
             Col(
                 "episodes_cut_off",
