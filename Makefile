@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 PIPC := $(PIP) install -q -c constraints.txt
 
-.PHONY: run test test-rest test-all setup setup-dev serve controller bench lint format clean screenshots
+.PHONY: run test test-rest test-all setup setup-dev serve controller bench lint format clean screenshots soak
 
 $(VENV)/.run: pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -62,6 +62,14 @@ test-all: test test-rest
 
 bench: setup-dev
 	$(PY) scripts/bench.py
+
+# A lab-day soak (tests/harness/soak.py): 16 participants through each template with a real
+# day's irregular events, the controller at 20 Hz, two dashboards polling, on SQLite and then
+# PostgreSQL; at the end every export, verify, every study's results, the server's memory
+# curve and the logs' error lines. About 15 minutes a database; SOAK_OPTS="--participants 4
+# --db sqlite" for a short day. The figures go to var/soak.json.
+soak: setup-dev
+	$(PY) scripts/soak.py --db both --json var/soak.json $(SOAK_OPTS)
 
 # A PNG of every page and each page's server time (published data loaded) into var/screenshots/.
 screenshots: setup-dev

@@ -26,7 +26,7 @@ import signal
 import subprocess
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from typing import Any
@@ -107,14 +107,6 @@ def _idle(exp: Any) -> None:
     _wait(lambda: not exp.get("/api/controller/state").json()["running"], "an idle controller")
 
 
-def _recording_at(exp: Any, min_step: int) -> None:
-    def at() -> bool:
-        st = exp.get("/api/controller/state").json()
-        return bool(st["running"] and (st.get("step") or 0) >= min_step)
-
-    _wait(at, f"the recording to reach step {min_step}")
-
-
 def _step(exp: Any, sid: int, *kinds: str) -> dict[str, Any]:
     return _wait(
         lambda: (v := _view(exp, sid))["step"]["kind"] in kinds and v, f"step {kinds} of {sid}"
@@ -130,15 +122,31 @@ def _rid() -> str:
 
 
 class Walker:
-    """One session's experimenter and tablet."""
+    """One session's experimenter and tablet.
 
-    def __init__(self, exp: Any, tablet: Any, ctl: Controller, study_id: int, m: MessyStudy):
+    ``ctl`` is anything with ``kill9()`` and ``restart()`` (:class:`Controller` here, the real
+    stack's controller process in tests/harness/soak.py). ``think``, called before each tablet
+    answer, is the participant's pace (none here); ``acked`` lists every answer the tablet had
+    acknowledged: (client_request_id, session id, episode id or None, item, value, status).
+    """
+
+    def __init__(self, exp: Any, tablet: Any, ctl: Any, study_id: int, m: MessyStudy):
         self.exp, self.tablet, self.ctl, self.m = exp, tablet, ctl, m
         p = _ok(exp.post(f"/api/studies/{study_id}/participants", json={"age_band": "25-34"}), 201)
         self.sid, self.pid, self.code = p["session_id"], p["participant_id"], p["code"]
         self.study_id = study_id
         self.token: str | None = None
         self.n = 0
+        self.think: Callable[[], None] = lambda: None
+        self.acked: list[tuple[str, int, int | None, str, int, int]] = []
+
+    def _answer(self, route: str, body: dict[str, Any], code: int) -> None:
+        assert self.token is not None
+        _ok(self.tablet.post(f"/api/tablet/{self.token}/{route}", json=body), code)
+        item = body.get("item", "performance")
+        self.acked.append(
+            (body["client_request_id"], self.sid, body.get("episode_id"), item, body["value"], code)
+        )
 
     def consent(self) -> None:
         # The version of the text read out, as the session page sends it.
@@ -198,11 +206,69 @@ class Walker:
         self.n += 1
         value = value if value is not None else 1 + self.n % 5
         body = {"value": value, "client_request_id": _rid(), "episode_id": eid}
-        assert self.token is not None
-        _ok(self.tablet.post(f"/api/tablet/{self.token}/ratings", json=body), 201)
+        self.think()
+        self._answer("ratings", body, 201)
         # A duplicated tap is answered from the stored rating, never stored twice.
-        _ok(self.tablet.post(f"/api/tablet/{self.token}/ratings", json=body), 200)
+        self._answer("ratings", body, 200)
         return eid
+
+    def change_answer(self, eid: int, value: int) -> None:
+        """The participant changes their answer before the experimenter moves on."""
+        self.think()
+        body = {"value": value, "client_request_id": _rid(), "episode_id": eid}
+        self._answer("ratings", body, 201)
+
+    def _reaches(self, min_step: int) -> bool:
+        """Wait for the recording just started to reach ``min_step``; False when it had ended
+        already (its start answered late, and the second click found it finished)."""
+
+        def at() -> str | None:
+            st = _ok(self.exp.get("/api/controller/state"))
+            if not st["running"]:
+                return "ended"
+            return "at" if (st.get("step") or 0) >= min_step else None
+
+        return _wait(at, f"the recording to reach step {min_step}") == "at"
+
+    def estop_during_recording(self) -> int | None:
+        """An e-stop mid-recording and its release; the episode it stopped (None: the
+        recording had ended before it could be stopped, see :meth:`_reaches`)."""
+        self.step()
+        eid = self.start_recording()
+        if not self._reaches(5):
+            return None
+        _ok(self.exp.post("/api/controller/estop"))
+        _idle(self.exp)
+        _ok(self.exp.post("/api/controller/estop/release", json={"confirm_session_id": self.sid}))
+        _step(self.exp, self.sid, "record", "instructions")
+        return eid
+
+    def kill_controller_during_recording(self) -> int | None:
+        """The controller killed mid-recording and restarted; the episode left incomplete
+        (None: the recording had ended before the kill, see :meth:`_reaches`)."""
+        self.step()
+        eid = self.start_recording()
+        if not self._reaches(5):
+            return None
+        self.ctl.kill9()
+        self.ctl.restart()
+        return eid
+
+    def repair(self, name: str) -> None:
+        """The tablet paired again: the old link stops working."""
+        old = self.token
+        self.pair(name)
+        assert self.tablet.get(f"/api/tablet/{old}/state").status_code in (404, 410)
+
+    def skip_current(self, reason: str) -> tuple[int, int] | None:
+        """Skip the current trial (if one is to be recorded); its (section, trial) position."""
+        v = self.step()
+        if v["step"]["kind"] not in ("instructions", "record"):
+            return None
+        t = v["step"]["trial"]
+        key = [t["section_position"], t["trial_position"]]
+        _act(self.exp, self.sid, "skip", trial=key, reason=reason)
+        return key[0], key[1]
 
     def trial(self, value: int | None = None) -> int:
         """Record and (where the trial is rated) rate the current trial; its episode id."""
@@ -225,13 +291,31 @@ class Walker:
         _ok(self.exp.post(f"/api/sessions/{self.sid}/open-questionnaire"))
         for i, it in enumerate(BLOCKS[QUESTIONNAIRE].items):
             body = {"item": it.id, "value": 1 + (i + 2) % 5, "client_request_id": _rid()}
-            _ok(self.tablet.post(f"/api/tablet/{self.token}/answers", json=body), 201)
+            self.think()
+            self._answer("answers", body, 201)
 
 
 def walk_messy_study(
     exp: Any, tablet: Any, database_url: str, kind: str, models: dict[str, int] | None = None
 ) -> MessyStudy:
     """The messy day for one template; see the module's docstring."""
+    m = create_messy_study(exp, kind, models)
+    ctl = Controller(database_url, exp.app)
+    ctl.start()
+    try:
+        _p1(exp, tablet, ctl, m)
+        _p2(exp, tablet, ctl, m)
+        _p3(exp, tablet, ctl, m)
+    finally:
+        ctl.close()
+    return m
+
+
+def create_messy_study(
+    exp: Any, kind: str, models: dict[str, int] | None = None, **config_: Any
+) -> MessyStudy:
+    """A study of this template, its design edited, cloned and the clone edited again (the
+    clone is the one to run); ``config_`` overrides the messy design's values."""
     config: dict[str, Any] = {"master_seed": 11, "questionnaires": [QUESTIONNAIRE], **FAST}
     if kind == "rbf_interpretation":
         config["r_div"] = 0.4
@@ -241,6 +325,7 @@ def walk_messy_study(
         assert models, "an evaluation study needs its natural and guided BC models"
         config["models"] = models
         config["evaluation_trials"] = 2
+    config |= config_
     name = f"messy {kind} {uuid.uuid4().hex[:6]}"
     original = _ok(
         exp.post("/api/studies", json={"name": name, "kind": kind, "config": config}), 201
@@ -255,16 +340,7 @@ def walk_messy_study(
     design = _ok(exp.get(f"/api/studies/{sid_}/design"))
     design["config"]["rating_question"] = "How well did the robot greet you?"
     _ok(exp.patch(f"/api/studies/{sid_}", json={"config": design["config"]}))
-    m = MessyStudy(kind, sid_, oid)
-    ctl = Controller(database_url, exp.app)
-    ctl.start()
-    try:
-        _p1(exp, tablet, ctl, m)
-        _p2(exp, tablet, ctl, m)
-        _p3(exp, tablet, ctl, m)
-    finally:
-        ctl.close()
-    return m
+    return MessyStudy(kind, sid_, oid)
 
 
 def _p1(exp: Any, tablet: Any, ctl: Controller, m: MessyStudy) -> None:
@@ -277,24 +353,17 @@ def _p1(exp: Any, tablet: Any, ctl: Controller, m: MessyStudy) -> None:
     # 1. A rating, then a changed answer while the experimenter has not moved on.
     eid = w.trial(value=2)
     if rated:
-        body = {"value": 4, "client_request_id": _rid(), "episode_id": eid}
-        _ok(tablet.post(f"/api/tablet/{w.token}/ratings", json=body), 201)
+        w.change_answer(eid, 4)
         m.changed_rating = (2, 4)
         m.events.append("changed answer")
     # 2. An e-stop mid-recording and its release; the trial is recorded again.
-    w.step()
-    m.estopped_episode = w.start_recording()
-    _recording_at(exp, 5)
-    _ok(exp.post("/api/controller/estop"))
-    _idle(exp)
-    _ok(exp.post("/api/controller/estop/release", json={"confirm_session_id": w.sid}))
+    m.estopped_episode = w.estop_during_recording()
     m.events.append("e-stop")
-    v = _step(exp, w.sid, "record", "instructions")
     w.trial()
     # 3. A redo: the recorded (and rated) episode is kept, excluded, and recorded again.
-    v = w.step()
+    w.step()
     redone = w.trial()
-    v = _act(exp, w.sid, "redo", episode_id=redone, reason="participant sneezed")
+    _act(exp, w.sid, "redo", episode_id=redone, reason="participant sneezed")
     m.redone_episode = redone
     m.events.append("redo")
     w.trial()
@@ -303,24 +372,14 @@ def _p1(exp: Any, tablet: Any, ctl: Controller, m: MessyStudy) -> None:
     _act(exp, w.sid, "resume")
     m.events.append("pause")
     # 5. The controller killed mid-recording and restarted; the trial is recorded again.
-    w.step()
-    m.killed_episode = w.start_recording()
-    _recording_at(exp, 5)
-    ctl.kill9()
-    ctl.restart()
+    m.killed_episode = w.kill_controller_during_recording()
     m.events.append("controller restart")
     w.trial()
     # 6. The tablet re-paired (the old link stops working), then a skipped trial.
-    old = w.token
-    w.pair("P1")
-    assert tablet.get(f"/api/tablet/{old}/state").status_code in (404, 410)
+    w.repair("P1")
     m.events.append("re-pair")
-    v = w.step()
-    if v["step"]["kind"] in ("instructions", "record"):
-        t = v["step"]["trial"]
-        key = [t["section_position"], t["trial_position"]]
-        _act(exp, w.sid, "skip", trial=key, reason="robot arm overheated")
-        m.skipped_trial = (key[0], key[1])
+    if (skipped := w.skip_current("robot arm overheated")) is not None:
+        m.skipped_trial = skipped
         m.events.append("skip")
     w.walk_to_done()
     w.questionnaire()
