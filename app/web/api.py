@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import csv
 import io
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import fields
+from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Request
@@ -251,12 +253,30 @@ def export(
         heads_log=settings.data_dir / HEADS_LOG,
     )
     stream = exporter.export_study(db, study_id, format, opts)
-    name = f"study-{study_id}-{format}.zip"
+    with db.read() as s:
+        st = s.get(Study, study_id)
+        study_name = st.name if st is not None else ""
+    name = export_filename(study_id, study_name, format, demographics, datetime.now(UTC))
     return StreamingResponse(
         stream,
         media_type="application/zip",
         headers={"Content-Disposition": f'attachment; filename="{name}"'},
     )
+
+
+def export_filename(
+    study_id: int, study_name: str, format: str, demographics: bool, when: datetime
+) -> str:
+    """The download's file name: which study, which format, with or without demographics and
+    the day (UTC), so two exports of a study never share a name in a Downloads folder, e.g.
+    ``study-12-rbf-pilot-csv-with-demographics-20261222.zip``. Letters, digits and hyphens only
+    (the study's name lowercased, other characters made hyphens, cut to 40)."""
+    slug = re.sub(r"[^a-z0-9]+", "-", study_name.lower()).strip("-")[:40].strip("-")
+    parts = [f"study-{study_id}", slug, re.sub(r"[^a-z0-9]+", "-", format.lower()).strip("-")]
+    if demographics:
+        parts.append("with-demographics")
+    parts.append(when.strftime("%Y%m%d"))
+    return "-".join(p for p in parts if p) + ".zip"
 
 
 @router.post(
