@@ -485,6 +485,16 @@ def _ratings(db: Database, study_id: int, item: str) -> dict[int, list[int]]:
     return out
 
 
+def _rating_counts(db: Database, study_id: int, item: str) -> dict[str, int]:
+    """``n_ratings`` as every page and the API count them (a changed answer once, its earlier
+    answers in ``n_ratings_changed``): outcomes.rating_counts."""
+    from app.services.outcomes import rating_counts
+
+    with db.read() as s:
+        counts = rating_counts(s, study_id, item)
+    return {"n_ratings": counts["ratings"], "n_ratings_changed": counts["changed"]}
+
+
 def _rating_of(ratings: dict[int, list[int]], eid: int) -> float | None:
     vals = ratings.get(eid)
     # More than one rating of a run means a re-rating; the latest answer stands.
@@ -613,7 +623,7 @@ def rbf_interpreter(db: Database, study_id: int, settings: AnalysisSettings) -> 
             "study": data.study,
             "rbfs": per_rbf,
             "influential": influential,
-            "n_ratings": sum(len(v) for v in ratings.values()),
+            **_rating_counts(db, study_id, settings.rating_item),
             "manipulation_check": manip,
             "manipulation_within_run": within_run_check(data.episodes, task, params),
             "status_counts": rbf_status,
@@ -798,7 +808,7 @@ def evaluation(
             "study": data.study,
             "participants": who,
             "likert": likert,
-            "n_ratings": sum(len(v) for v in ratings.values()),
+            **_rating_counts(db, study_id, settings.rating_item),
             "rbf": rbf,
             "rbf_selection": rbf_note,
             "status_counts": rbf_status,

@@ -97,6 +97,24 @@ def _superseding(s: Session, ids: list[int]) -> dict[int, int]:
     return out
 
 
+def rating_counts(s: Session, study_id: int, item: str | None = None) -> dict[str, int]:
+    """The count of a study's ratings that every page and the API state: the ratings of its
+    episodes (``item`` only, when given), a changed answer counted once, as its latest answer
+    (the one the analyses use). ``changed``: the earlier answers a change replaced, kept as
+    history (in no count of ratings)."""
+    q = (
+        select(Rating.id, Rating.supersedes_id)
+        .join(Episode, Episode.id == Rating.episode_id)
+        .where(Episode.study_id == study_id)
+    )
+    if item is not None:
+        q = q.where(Rating.item == item)
+    rows = s.execute(q).all()
+    ids = {rid for rid, _ in rows}
+    replaced = {old for _, old in rows if old is not None and old in ids}
+    return {"ratings": len(ids) - len(replaced), "changed": len(replaced)}
+
+
 def effective(rows: list[Any]) -> list[Any]:
     """The rows no later answer supersedes (RatingRow or AnswerRow)."""
     return [r for r in rows if r.superseded_by is None]
@@ -264,8 +282,10 @@ def outcomes_summary(s: Session, study_id: int) -> dict[str, Any]:
     q_means = {
         b: _mean([m for c in q_rows.values() if (m := c[b]["mean"]) is not None]) for b in blocks
     }
+    counts = rating_counts(s, study_id)
     return {
-        "n_ratings": len(rows),
+        "n_ratings": counts["ratings"],
+        "n_ratings_changed": counts["changed"],
         "rated_items": sorted({r.item for r in rows}),
         "columns": columns,
         "rows": table["rows"],

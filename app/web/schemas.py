@@ -208,7 +208,8 @@ class RbfResults(Open):
     study: AnalysedStudy
     rbfs: dict[str, RbfLikert]
     influential: list[str]
-    n_ratings: int
+    n_ratings: int = Field(description="ratings of the analysed item, a changed answer once")
+    n_ratings_changed: int = Field(0, description="earlier answers a change replaced (history)")
     manipulation_check: dict[str, ManipulationCheck]
     manipulation_within_run: dict[str, Any]
     status_counts: dict[str, StatusCounts]
@@ -249,7 +250,8 @@ class EvaluationResults(Open):
     study: AnalysedStudy
     participants: list[str]
     likert: ByPolicy
-    n_ratings: int
+    n_ratings: int = Field(description="ratings of the analysed item, a changed answer once")
+    n_ratings_changed: int = Field(0, description="earlier answers a change replaced (history)")
     rbf: dict[str, RbfByPolicy]
     rbf_selection: str
     status_counts: dict[str, dict[str, StatusCounts]] = Field(description="RBF -> policy -> counts")
