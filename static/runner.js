@@ -12,6 +12,17 @@ async function api(method, path, body) {
   if (!r.ok) throw new Error(data.detail || r.statusText);
   return data;
 }
+// A reason the server records (redo, skip, end early, finishing without the questionnaire):
+// asked again while the answer is empty or blank; null when the experimenter cancels.
+function askReason(question) {
+  let hint = '';
+  for (;;) {
+    const r = prompt(hint + question);
+    if (r === null) return null;
+    if (r.trim()) return r.trim();
+    hint = 'A reason is needed (it is recorded). ';
+  }
+}
 function showError(e) { const p = document.getElementById('error'); p.hidden = !e; p.textContent = e ? String(e.message || e) : ''; }
 
 function render(v) {
@@ -30,6 +41,11 @@ function render(v) {
     pause: !['paused', 'done', 'ended'].includes(k), resume: k === 'paused', redo: !!v.redo_target,
     skip: !!t && !['paused', 'ended'].includes(k), end_early: !['ended'].includes(k) && v.status !== 'completed'};
   for (const b of document.querySelectorAll('[data-act]')) b.hidden = !show[b.dataset.act];
+  // Finishing with the questionnaire unanswered needs a reason: say so beside the button.
+  const q = v.questionnaire_status || {};
+  const qNote = document.getElementById('questionnaire-note');
+  qNote.hidden = !(show.finish && q.unanswered);
+  qNote.textContent = q.unanswered ? `Not finished yet: ${q.unanswered}. Open it on the tablet, or Finish gives a reason.` : '';
   const consentText = document.getElementById('consent-text');
   if (consentText) consentText.hidden = k !== 'consent';
   const tbody = document.querySelector('#plan tbody');
@@ -57,9 +73,13 @@ async function act(kind) {
     else {
       const body = {kind};
       if (kind === 'consent') body.consent_version = root.dataset.consent;
-      if (kind === 'skip') { body.trial = key; body.reason = prompt('Why skip this trial?'); if (!body.reason) return; }
-      if (kind === 'redo') { body.episode_id = view.redo_target.episode_id; body.reason = prompt('Why redo? (the old episode is kept, marked excluded)'); if (!body.reason) return; }
-      if (kind === 'end_early') { body.reason = prompt('Why end the session early?'); if (!body.reason) return; }
+      if (kind === 'skip') { body.trial = key; body.reason = askReason('Why skip this trial?'); if (!body.reason) return; }
+      if (kind === 'redo') { body.episode_id = view.redo_target.episode_id; body.reason = askReason('Why redo? (the old episode is kept, marked excluded)'); if (!body.reason) return; }
+      if (kind === 'end_early') { body.reason = askReason('Why end the session early?'); if (!body.reason) return; }
+      if (kind === 'finish' && view.questionnaire_status && view.questionnaire_status.unanswered) {
+        body.reason = askReason(`${view.questionnaire_status.unanswered}. Why finish the session without it?`);
+        if (!body.reason) return;
+      }
       if (kind === 'continue_after_break') body.section_position = view.step.section_position;
       render(await api('POST', `/api/sessions/${sid}/actions`, body));
       return;

@@ -6,7 +6,7 @@
 // words when its link was revoked (the experimenter paired again or unpaired).
 const token = document.body.dataset.token;
 const $ = (id) => document.getElementById(id);
-const SCREENS = ['locked', 'consent', 'instruction', 'form', 'questionnaire', 'saved', 'finished', 'unpaired'];
+const SCREENS = ['locked', 'consent', 'instruction', 'form', 'questionnaire', 'q-done', 'saved', 'finished', 'unpaired'];
 const POLL_MS = 700;
 const UNPAIRED_POLL_MS = 5000;
 let screen = 'locked';
@@ -65,7 +65,7 @@ async function poll() {
   try { s = await r.json(); } catch (e) { return; }
   if (pending || qPending) return;
   if (s.open && s.questionnaire) { current = null; showItem(s); return; }
-  qItem = null;
+  qItem = null; qIndex = null;
   if (s.open) {
     if (screen !== 'form' || !current || current.episode_id !== s.episode_id || current.change) openForm(s, false, null);
     return;
@@ -80,6 +80,7 @@ async function poll() {
   }
   current = null; answered = null;
   if (s.finished) { show('finished'); return; }
+  if (s.questionnaire_done) { show('q-done'); return; }
   if (s.consent) { $('consent-text').textContent = s.consent; show('consent'); return; }
   if (s.instruction) { $('instruction-text').textContent = s.instruction; show('instruction'); return; }
   if (screen !== 'locked') { show('locked'); }
@@ -118,22 +119,38 @@ async function send() {
   }
 }
 
-// End-of-session questionnaire: one item per screen; an item answered again while the
-// questionnaire is open replaces the earlier answer (kept as a superseded row).
-let qItem = null;
+// End-of-session questionnaire: one item per screen, with Back to the previous item (its
+// stored answer shown selected). An item answered again while the questionnaire is open
+// replaces the earlier answer (a new row superseding it; the same answer tapped again stores
+// nothing). After the last item the server closes the questionnaire: the done screen.
+let qItem = null;     // the item on screen
+let qIndex = null;    // its position in qItems
+let qItems = [];
+let qAnswers = {};    // item id -> the stored answer
 let qPending = null;
-function showItem(s) {
-  if (qPending) return;
-  const items = s.questionnaire.flatMap((b) => b.items.map((it) => ({...it, title: b.title, min: b.scale_min, max: b.scale_max})));
-  const todo = items.filter((it) => !s.answered.includes(it.id));
-  if (!todo.length) { show('locked'); return; }
-  if (qItem && qItem.id === todo[0].id && screen === 'questionnaire') return;
-  qItem = todo[0];
+function renderItem() {
+  qItem = qItems[qIndex];
+  const stored = qAnswers[qItem.id];
   $('q-title').textContent = qItem.title;
   $('q-left').textContent = qItem.left; $('q-right').textContent = qItem.right;
-  $('q-progress').textContent = `${items.length - todo.length + 1} / ${items.length}`;
-  for (const b of document.querySelectorAll('.q-choice')) { b.disabled = false; b.setAttribute('aria-checked', 'false'); }
-  $('q-status').textContent = ''; show('questionnaire');
+  $('q-progress').textContent = `${qIndex + 1} / ${qItems.length}`;
+  for (const b of document.querySelectorAll('.q-choice')) { b.disabled = false; b.setAttribute('aria-checked', String(Number(b.dataset.value) === stored)); }
+  $('q-status').textContent = stored === undefined ? '' : `Your answer is ${stored}: tap it to keep it, or another number to change it.`;
+  $('q-back').hidden = qIndex === 0; $('q-back').disabled = false;
+  show('questionnaire');
+}
+function showItem(s) {
+  if (qPending) return;
+  qItems = s.questionnaire.flatMap((b) => b.items.map((it) => ({...it, title: b.title, min: b.scale_min, max: b.scale_max})));
+  qAnswers = s.answers || Object.fromEntries(s.answered.map((id) => [id, undefined]));
+  const first = qItems.findIndex((it) => !(it.id in qAnswers));
+  if (first < 0) { show('q-done'); return; }
+  // Looking back (or forward again through answered items) stays where it is; else the first
+  // item not answered yet.
+  const keep = screen === 'questionnaire' && qIndex !== null && qIndex <= first && qItems[qIndex] && qItem && qItems[qIndex].id === qItem.id;
+  if (keep) return;
+  qIndex = first;
+  renderItem();
 }
 async function sendAnswer() {
   while (qPending) {
@@ -141,8 +158,17 @@ async function sendAnswer() {
       const r = await fetch(`/api/tablet/${token}/answers`, {method: 'POST', headers: {'Content-Type': 'application/json'}, body: JSON.stringify(qPending)});
       $('offline').hidden = true; failures = 0;
       const body = await r.json().catch(() => ({}));
-      if (!r.ok) $('q-status').textContent = body.detail || r.statusText;
-      qPending = null; qItem = null; poll(); return;
+      if (!r.ok) {
+        $('q-status').textContent = body.detail || r.statusText;
+        for (const b of document.querySelectorAll('.q-choice')) b.disabled = false;
+        qPending = null; return;
+      }
+      qAnswers[qPending.item] = body.value;
+      qPending = null;
+      // On to the next item (answered ones show their answer); past the last, the server
+      // has closed the questionnaire and the next poll shows the done screen.
+      if (qIndex !== null && qIndex + 1 < qItems.length) { qIndex += 1; renderItem(); }
+      poll(); return;
     } catch (e) { $('q-status').textContent = 'Connection lost — retrying…'; offline(true); await new Promise((res) => setTimeout(res, 1000)); }
   }
 }
@@ -150,6 +176,11 @@ async function sendAnswer() {
 document.addEventListener('click', (e) => {
   if (e.target.closest('#change')) {
     if (answered && !pending) openForm(answered, true, answered.value);
+    return;
+  }
+  if (e.target.closest('#q-back')) {
+    if (qPending || qIndex === null || qIndex === 0) return;
+    qIndex -= 1; renderItem();
     return;
   }
   const q = e.target.closest('.q-choice');

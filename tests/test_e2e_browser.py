@@ -329,7 +329,7 @@ def test_questionnaire_on_the_tablet(stack, browser, module_imported_db):
             _fits_width(tab)
             _shot(tab, "tablet-questionnaire")
         tab.locator(f'.q-choice[data-value="{i + 1}"]').tap()
-    tab.locator("#locked").wait_for(state="visible")
+    tab.locator("#q-done").wait_for(state="visible")  # the done screen after the last item
     with imported_db.read() as s:
         rows = list(s.scalars(select(Rating).where(Rating.session_id == sid).order_by(Rating.id)))
     assert [(r.item, r.value, r.scale_min, r.scale_max) for r in rows] == [

@@ -255,6 +255,8 @@ def _locked() -> dict:
         "anchors": {},
         "questionnaire": None,
         "answered": [],
+        "answers": {},
+        "questionnaire_done": False,
         "answer": None,
         "instruction": None,
         "finished": False,

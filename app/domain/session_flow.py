@@ -41,7 +41,8 @@ resent episode or rating, pressing pause twice) are valid and change nothing, so
 requests are harmless. :func:`apply_action` is the reference of what each action does to the
 facts; the web layer performs the same change on its database rows. Choices beyond the brief:
 ``finish`` closes a session once every trial is finished (so the last demonstration can still
-be redone before closing), and ``redo`` also applies to the trial just finished while nothing
+be redone before closing) and the study's end-of-session questionnaire is answered, or with the
+experimenter's reason for finishing without it (recorded), and ``redo`` also applies to the trial just finished while nothing
 has been recorded after it (HBF trials need no rating, so the step moves on at once).
 """
 
@@ -445,6 +446,16 @@ class SessionFacts:
     # the end-of-session questionnaire; at most one of the two.
     open_rating: tuple[int, str] | None = None
     open_questionnaire: tuple[str, ...] = ()
+    # The study's end-of-session questionnaire: how many items it has and how many of them
+    # the participant answered; "finish" wants them all, or the experimenter's reason.
+    questionnaire_items: int = 0
+    questionnaire_answered: int = 0
+    # Why the session was finished with its questionnaire (partly) unanswered.
+    finish_reason: str | None = None
+
+    @property
+    def questionnaire_missing(self) -> int:
+        return max(0, self.questionnaire_items - self.questionnaire_answered)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "open_questionnaire", tuple(self.open_questionnaire))
@@ -631,7 +642,8 @@ class Action:
 
     Fields each kind needs: consent → consent_version; start_recording → trial;
     episode_recorded → trial, episode_id (and incomplete); rate → episode_id;
-    redo → episode_id, reason; skip → trial, reason; end_early → reason;
+    redo → episode_id, reason; skip → trial, reason; end_early → reason; finish → a reason
+    when the study's questionnaire is (partly) unanswered;
     continue_after_break → section_position; open_rating → episode_id (and item);
     open_questionnaire → blocks. They name what the sender saw, so a request from a stale page
     is refused instead of acting on another trial.
@@ -727,11 +739,29 @@ def _v_end_early(plan: SessionPlan, facts: SessionFacts, action: Action, step: S
     return True
 
 
+def questionnaire_unanswered(facts: SessionFacts) -> str | None:
+    """Why the planned questionnaire keeps the session from finishing, in words; None when
+    there is none or every item is answered."""
+    missing, total = facts.questionnaire_missing, facts.questionnaire_items
+    if not missing:
+        return None
+    if missing == total:
+        opened = "is open on the tablet" if facts.open_questionnaire else "has not been opened"
+        return f"the questionnaire ({total} items) {opened} and is not answered yet"
+    return f"{missing} of the questionnaire's {total} items are not answered yet"
+
+
 def _v_finish(plan: SessionPlan, facts: SessionFacts, action: Action, step: Step) -> bool:
     if facts.status == "completed":
         return False
     if step.kind != "done":
         raise FlowError(f"the session cannot be finished yet: {_blocked(step)}")
+    why = questionnaire_unanswered(facts)
+    if why and not (action.reason and action.reason.strip()):
+        raise FlowError(
+            f"the session cannot be finished yet: {why}; open it on the tablet, or give a "
+            "reason to finish without it (it is recorded)"
+        )
     return True
 
 
@@ -942,7 +972,12 @@ def apply_action(plan: SessionPlan, facts: SessionFacts, action: Action) -> Sess
         return replace(facts, open_questionnaire=tuple(action.blocks or ()), open_rating=None)
     if kind == "close_questionnaire":
         return replace(facts, open_questionnaire=())
-    return replace(facts, status="completed", open_rating=None)  # finish
+    # finish: a reason is kept only when the questionnaire was left (partly) unanswered.
+    reason = action.reason.strip() if action.reason and facts.questionnaire_missing else None
+    # The tablet shows its closing screen: a questionnaire left open closes with the session.
+    return replace(
+        facts, status="completed", open_rating=None, open_questionnaire=(), finish_reason=reason
+    )
 
 
 def close_rating(facts: SessionFacts, episode_id: int) -> SessionFacts:

@@ -819,6 +819,7 @@ def _sessions_and_trials(
                 "participant_excluded": p.excluded,
                 "participant_excluded_reason": p.excluded_reason,
                 **told[sess.id],
+                "questionnaire_skipped_reason": state.get("finish_reason"),
             }
         )  # fmt: skip
         for sec in sections:

@@ -17,11 +17,12 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from app.domain import session_flow as flow
+from app.domain.questionnaires import get_block
 from app.domain.study import (
     CONDITIONS_BY_KIND,
     PAPER_CONSENT_VERSION,
-    StudyConfig,
     STORED,
+    StudyConfig,
     StudyKind,
     validate_condition,
 )
@@ -446,6 +447,18 @@ def _load(s: Session, session_id: int, planless_ok: bool = False) -> Loaded:
         )
     state = sess.state or {}
     opened = state.get("open_rating")
+    planned_items = {it.id for b in cfg.questionnaires for it in get_block(b).items}
+    answered_items = (
+        set(
+            s.scalars(
+                select(Rating.item).where(
+                    Rating.session_id == session_id, Rating.episode_id.is_(None)
+                )
+            )
+        )
+        if planned_items
+        else set()
+    )
     facts = flow.SessionFacts(
         consented=sess.consented_at is not None,
         consent_version=sess.consent_version,
@@ -455,6 +468,9 @@ def _load(s: Session, session_id: int, planless_ok: bool = False) -> Loaded:
         ended_reason=state.get("ended_reason"),
         open_rating=(opened["episode_id"], opened.get("item", "performance")) if opened else None,
         open_questionnaire=tuple(state.get("open_questionnaire") or ()),
+        questionnaire_items=len(planned_items),
+        questionnaire_answered=len(planned_items & answered_items),
+        finish_reason=state.get("finish_reason"),
     )
     return Loaded(study, sess, plan, facts, trial_ids)
 
@@ -492,6 +508,14 @@ def session_view(db: Database, session_id: int) -> dict[str, Any]:
             > 0,
             "trial_id": ld.trial_ids.get(step.trial.key) if step.trial else None,
             "redo_target": _redo(ld),
+            "questionnaire_status": {
+                "items": ld.facts.questionnaire_items,
+                "answered": ld.facts.questionnaire_answered,
+                "open": bool(ld.facts.open_questionnaire),
+                # Why "finish" asks for a reason now, in words (None: it does not).
+                "unanswered": flow.questionnaire_unanswered(ld.facts),
+                "finish_reason": ld.facts.finish_reason,
+            },
         }
 
 
@@ -623,6 +647,8 @@ def _store(s: Session, ld: Loaded, after: flow.SessionFacts, a: flow.Action) -> 
         )
     if after.open_questionnaire != before.open_questionnaire:
         state["open_questionnaire"] = list(after.open_questionnaire) or None
+    if after.finish_reason != before.finish_reason:
+        state["finish_reason"] = after.finish_reason
     # start_recording, episode_recorded and rate leave their trace elsewhere (the controller
     # writes the episode, the tablet the rating).
     sess.state = state

@@ -244,6 +244,23 @@ def _answered_in(s: Session, session_id: int) -> list[str]:
     return sorted(set(items))
 
 
+def _answers_in(s: Session, session_id: int) -> dict[str, int]:
+    """Each questionnaire item's effective (latest) answer: what the tablet shows when the
+    participant goes back to an item."""
+    rows = s.execute(
+        select(Rating.item, Rating.value)
+        .where(Rating.session_id == session_id, Rating.episode_id.is_(None))
+        .order_by(Rating.id)
+    )
+    return {item: value for item, value in rows}
+
+
+def questionnaire_done_in(s: Session, session_id: int, blocks: list[str]) -> bool:
+    """Every item of the study's questionnaire ``blocks`` is answered (False without any)."""
+    wanted = {it.id for b in blocks for it in get_block(b).items}
+    return bool(wanted) and wanted <= set(_answered_in(s, session_id))
+
+
 def _answered(db: Database, session_id: int) -> list[str]:
     with db.read() as s:
         return _answered_in(s, session_id)
@@ -340,10 +357,12 @@ def _state_in(s: Session, sid: int) -> dict[str, Any] | None:
     st = _state(s, sid)
     blocks = list(st.get("open_questionnaire") or [])
     if blocks:
+        answers = _answers_in(s, sid)
         return {
             "open": True,
             "questionnaire": [get_block(b).to_dict() for b in blocks],
-            "answered": _answered_in(s, sid),
+            "answered": sorted(answers),
+            "answers": answers,
         }
     open_ = st.get("open_rating")
     if open_:
@@ -371,6 +390,10 @@ def _state_in(s: Session, sid: int) -> dict[str, Any] | None:
     ).consent_text
     if status in ("completed", "ended_early"):
         return {"open": False, "finished": True}
+    planned = list(((study.config if study else None) or {}).get("questionnaires") or [])
+    if planned and questionnaire_done_in(s, sid, planned):
+        # The last item answered: a done screen until the experimenter closes the session.
+        return {"open": False, "questionnaire_done": True}
     if not consented and consent_text:
         # Before consent the participant reads the study's consent text on the tablet
         # while the experimenter goes through it; consent itself is recorded at the desk.

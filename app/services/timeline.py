@@ -205,7 +205,11 @@ def session_timeline(db: Database, session_id: int) -> Timeline:
                 duration, pause_start = max(0.0, (at - pause_start).total_seconds()), None
             elif ev.action == "session_consent" and sess.consent_version:
                 details = {"version": sess.consent_version}
-            anchored.append((at, label, _detail(ev.action, details), duration))
+            text = _detail(ev.action, details)
+            if ev.action == "session_finish" and details.get("reason"):
+                # The only reason a finish takes: the questionnaire was left unanswered.
+                text = f"questionnaire not answered, reason: {details['reason']}"
+            anchored.append((at, label, text, duration))
         finished = as_utc(sess.ended_at) if sess.ended_at else None
         study_id, status = sess.study_id, sess.status
     # The rows no event names go in by time, before the first later event.

@@ -118,6 +118,11 @@ class SessionView(BaseModel):
     tablet_paired: bool
     trial_id: int | None
     redo_target: RedoTarget | None
+    questionnaire_status: dict[str, Any] = Field(
+        default_factory=dict,
+        description="the study's questionnaire: items, answered, open, unanswered (why finish "
+        "asks for a reason, in words, or None), finish_reason",
+    )
 
 
 class OverviewStudy(StudyRef):

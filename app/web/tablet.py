@@ -76,6 +76,10 @@ class TabletState(BaseModel):
     # End-of-session questionnaire: the blocks open now and the item ids already answered.
     questionnaire: list[dict] | None = None
     answered: list[str] = Field(default_factory=list)
+    # Their effective answers, by item id: shown selected when the participant goes back.
+    answers: dict[str, int] = Field(default_factory=dict)
+    # Every item of the study's questionnaire is answered: the tablet's done screen.
+    questionnaire_done: bool = False
     # The answer just given (open is False): shown with a way to change it until the
     # experimenter moves on.
     answer: dict[str, Any] | None = None
