@@ -357,6 +357,9 @@ def test_bad_exports_are_refused_with_one_line(recorded, tmp_path, db):
         zipfile.ZipFile(tmp_path / "p.zip", "w") as dst,
     ):
         for name in src.namelist():
-            dst.writestr(name, src.read(name))
-    with pytest.raises(CsvImportError, match="only csv exports re-import"):
+            data = src.read(name)
+            if name == "manifest.json":
+                data = data.replace(b'"format": "published"', b'"format": "parquet"')
+            dst.writestr(name, data)
+    with pytest.raises(CsvImportError, match="only this platform's csv and published exports"):
         import_csv_export(db, tmp_path / "p.zip")

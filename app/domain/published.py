@@ -26,8 +26,23 @@ RECORDING_FILES: dict[str, tuple[int, str]] = {
 # per questionnaire answer.
 RATINGS_FILE = "ratings.csv"
 QUESTIONNAIRE_FILE = "questionnaire.csv"
-OUTCOME_FILES = (RATINGS_FILE, QUESTIONNAIRE_FILE)
-FIELD_TO_FILE = {field: name for name, (_, field) in RECORDING_FILES.items()}
+# Also the platform's own: per recording folder, what each episode in its files is (trial,
+# condition, exclusion), so that a study with redos, skips or an early end reads back as it
+# was; the authors' order lists alone cannot say which run of a factor a lone episode is.
+EPISODES_FILE = "episodes.csv"
+# The platform's recordings hold two joint arrays the authors' files do not: what the puppet
+# was commanded, and the performer's joints when the puppet diverged from them (diversion runs).
+EXTRA_RECORDING_FILES: dict[str, tuple[int, str]] = {
+    "puppet_commands.csv": (6, "command"),
+    "performer_actions.csv": (6, "performer_joints"),
+}
+OUTCOME_FILES = (RATINGS_FILE, QUESTIONNAIRE_FILE, EPISODES_FILE, *EXTRA_RECORDING_FILES)
+# A step at which a measurement was not taken (the pose tracker lost the person) is a row of
+# ``nan``: the published data has none, but a recording made here can.
+MISSING_ROW_FIELDS = ("observation", "human_hand")
+FIELD_TO_FILE = {
+    field: name for name, (_, field) in (RECORDING_FILES | EXTRA_RECORDING_FILES).items()
+}
 
 HUMAN_FEATURE = "human_feature_experiment"
 ROBOT_FACTOR = "robot_factor_experiment"
@@ -78,13 +93,17 @@ def rbf_to_factor_folder(rbf: str) -> int:
     return int(rbf.split("-")[1]) - 1
 
 
-def parse_recording(text: str, ncols: int, steps: int, name: str = "<file>") -> ParsedFile:
+def parse_recording(
+    text: str, ncols: int, steps: int | None, name: str = "<file>", allow_missing: bool = False
+) -> ParsedFile:
     """Split a recording file into episodes of ``steps`` rows of ``ncols`` numbers.
 
     Raises FormatError naming the line and the problem on any deviation: a wrong column
     count, a value that is not a plain ASCII decimal number, NaN or inf inside a data row, a
     value beyond the float range, a data row before the first ``inf`` marker, or an episode
-    that is not exactly ``steps`` rows long.
+    that is not exactly ``steps`` rows long (any length when ``steps`` is None: the platform's
+    own files say each episode's length beside them). With ``allow_missing`` a row of ``nan`` in every
+    column (a step not measured) is read as a NaN row; a partial one is still refused.
     """
     crlf = "\r\n" in text
     final_newline = text.endswith("\n")
@@ -109,10 +128,15 @@ def parse_recording(text: str, ncols: int, steps: int, name: str = "<file>") -> 
         # reads as inf but is a data value out of range, never a marker.
         if all(_MARKER.fullmatch(c) for c in cells):
             if current is not None:
-                _close(episodes, current, steps, name, lineno)
+                _close(episodes, current, steps, name, lineno, ncols)
             current = []
             continue
         values = [float(c) for c in cells]
+        if allow_missing and all(math.isnan(v) for v in values):
+            if current is None:
+                raise FormatError(f"{name}: line {lineno}: data before the first inf marker row")
+            current.append(values)
+            continue
         if any(math.isnan(v) for v in values) or any(_INF_TEXT.fullmatch(c) for c in cells):
             raise FormatError(f"{name}: line {lineno}: inf or NaN inside a data row")
         if any(math.isinf(v) for v in values):
@@ -124,29 +148,38 @@ def parse_recording(text: str, ncols: int, steps: int, name: str = "<file>") -> 
         current.append(values)
     if current is None:
         raise FormatError(f"{name}: no episodes (no inf marker row)")
-    _close(episodes, current, steps, name, len(lines) + 1)
+    _close(episodes, current, steps, name, len(lines) + 1, ncols)
     return ParsedFile(episodes, delimiter, crlf, final_newline)
 
 
 def _close(
-    episodes: list[np.ndarray], rows: list[list[float]], steps: int, name: str, lineno: int
+    episodes: list[np.ndarray],
+    rows: list[list[float]],
+    steps: int | None,
+    name: str,
+    lineno: int,
+    ncols: int = 0,
 ) -> None:
-    if len(rows) != steps:
+    if steps is not None and len(rows) != steps:
         raise FormatError(
             f"{name}: episode {len(episodes) + 1} (ending before line {lineno}) has "
             f"{len(rows)} rows, expected {steps}"
         )
-    episodes.append(np.asarray(rows, dtype=np.float64))
+    # An episode cut off before its first step (a controller killed at once) has no rows.
+    episodes.append(np.asarray(rows, dtype=np.float64) if rows else np.empty((0, ncols)))
 
 
 def format_recording(episodes: list[np.ndarray]) -> str:
     """Write episodes in the default published style: space-separated, LF, final newline.
 
-    Values are written with Python's ``repr`` so that a re-import gives the same floats.
+    Values are written with Python's ``repr`` so that a re-import gives the same floats; a
+    step that was not measured (a row of NaN) is written as ``nan`` in every column.
     """
     out: list[str] = []
     for ep in episodes:
         arr = np.asarray(ep, dtype=np.float64)
+        if arr.ndim != 2:
+            raise ValueError(f"an episode's array must be 2-D (steps x columns), got {arr.shape}")
         out.append(" ".join(["inf"] * arr.shape[1]))
         out.extend(" ".join(repr(float(v)) for v in row) for row in arr)
     return "\n".join(out) + "\n"

@@ -116,10 +116,10 @@ def _check_manifest(zf: zipfile.ZipFile) -> dict[str, Any]:
         raise CsvImportError("manifest.json: missing (not an export of this platform)") from None
     except json.JSONDecodeError as e:
         raise CsvImportError(f"manifest.json: not JSON ({e})") from None
-    if manifest.get("format") != "csv":
+    if manifest.get("format") not in ("csv", "published"):
         raise CsvImportError(
-            f"manifest.json: format {manifest.get('format')!r}; only csv exports re-import here "
-            "(a published export re-imports with import-published)"
+            f"manifest.json: format {manifest.get('format')!r}; only this platform's csv and "
+            "published exports re-import here"
         )
     for f in manifest.get("files", []):
         try:
@@ -139,6 +139,15 @@ def import_csv_export(db: Database, path: Path | str, actor: str = "cli") -> Csv
         raise CsvImportError(f"{path}: not a readable zip ({e})") from None
     with zf:
         manifest = _check_manifest(zf)
+        if manifest["format"] == "published":
+            from app.services.published_reimport import ReimportError, import_published_export
+
+            try:
+                return CsvImportSummary(
+                    *import_published_export(db, zf, manifest, path.name, actor)
+                )
+            except ReimportError as e:
+                raise CsvImportError(str(e)) from None
         try:
             study = json.loads(zf.read("study.json"))
         except KeyError:
@@ -310,10 +319,12 @@ def _steps(zf: zipfile.ZipFile) -> dict[int, dict[str, Any]]:
         for field in STEP_ARRAYS:
             cols = _ARRAY_COLUMNS[field]
             values = [[_float(r[c]) for c in cols] for r in rs]
-            absent = any(v is None for row in values for v in row)
-            arrays[field] = None if absent else values
-            for row, v in zip(rows, values, strict=True):
-                row[field] = None if absent else v
+            # A step without the array (a pose lost at that step) has empty cells: that step
+            # stores none, the others keep theirs; the content hash sees the array as absent.
+            missing = [any(v is None for v in row) for row in values]
+            arrays[field] = None if any(missing) else values
+            for row, v, gone in zip(rows, values, missing, strict=True):
+                row[field] = None if gone else v
         # The control loop's timings (exports made before they were written have no columns).
         for row, r in zip(rows, rs, strict=True):
             timing: dict[str, float] = {}

@@ -28,6 +28,13 @@ class Invalid(ServiceError):
     status = 422
 
 
+class Failed(ServiceError):
+    """The request was right but the work failed on our side (a bug, a full disk): nothing was
+    delivered or kept, and the failure is recorded."""
+
+    status = 500
+
+
 class Forbidden(ServiceError):
     """The request is understood but this user may not make it (not a member of the study,
     a role too low for it, or published data, which nobody may change)."""
