@@ -55,7 +55,8 @@ test: setup-dev
 	$(PY) -m pytest -q -n auto -m "$(QUICK)"
 
 test-rest: setup-dev
-	$(PY) -m pytest -q -n auto -m "(slow or browser) and not load and not crash"
+	# loadgroup: a module's tests that share one costly fixture (xdist_group) run on one worker.
+	$(PY) -m pytest -q -n auto --dist loadgroup -m "(slow or browser) and not load and not crash"
 	$(PY) -m pytest -q -m "load or crash"
 
 test-all: test test-rest
