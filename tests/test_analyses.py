@@ -266,10 +266,12 @@ def test_within_run_check_lists_a_recorded_run_with_a_gap_and_skips_imported_one
 @pytest.mark.slow
 def test_one_request_computes_each_feature_once_and_gets_the_same_results(imported_db):
     """Issue 24: the results are computed with each episode's segmentations and features
-    memoised for the request, and the sensitivity grid's tests read t and p alone
-    (stats.paired_t). Every number is the one the plain computation (each call on its own, as
-    the module's other tests check it) gives, down to the JSON."""
+    memoised for the request (and stored episodes' features kept across requests), and the
+    sensitivity grid's tests read t and p alone (stats.paired_t). Every number is the one the
+    plain computation (each call on its own, as the module's other tests check it) gives, down
+    to the JSON."""
     from app.services import analyses
+    from app.storage import audit
 
     plain = {
         "hbf_collection": hbf_selection,
@@ -281,6 +283,14 @@ def test_one_request_computes_each_feature_once_and_gets_the_same_results(import
         expected = {"kind": kind, **analysis(imported_db, sid, AnalysisSettings())}
         got = analyses.study_results(imported_db, sid)
         assert json.dumps(got, sort_keys=True) == json.dumps(expected, sort_keys=True), kind
+        # After a change (here an audited event) the next request recomputes, taking each
+        # stored episode's feature values from the store kept across requests: same results.
+        with imported_db.write() as s:
+            audit.record(s, "test", "rating", f"study:{sid}")
+        again = analyses.study_results(imported_db, sid)
+        assert again is not got
+        assert json.dumps(again, sort_keys=True) == json.dumps(expected, sort_keys=True), kind
+    assert analyses._FEATURE_STORE  # the store was used
 
 
 def test_the_grid_t_test_is_the_full_test_s_t_and_p():

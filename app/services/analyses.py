@@ -128,6 +128,8 @@ def load_study(db: Database, study_id: int, settings: AnalysisSettings) -> Study
                 )
             else:
                 keep.append(LoadedEpisode(info, arrays))
+                if (known := _STORED_ARRAYS.get()) is not None and info.content_hash:
+                    known[id(arrays)] = (arrays, (db.url, info.id, info.content_hash))
     return StudyData(meta, keep, left_out)
 
 
@@ -143,15 +145,31 @@ _FEATURE_MEMO: ContextVar[dict[tuple[str, int, Any], tuple[Any, FeatureValue]] |
 )
 
 
+# Inside ``_memoised``: the arrays load_study read, by id, with the stored episode they are
+# (database, episode id, content hash: the hash covers every step array).
+_STORED_ARRAYS: ContextVar[dict[int, tuple[Any, tuple[str, int, str]]] | None] = ContextVar(
+    "stored_arrays", default=None
+)
+# Feature values of stored episodes across requests, by (episode, content hash, feature,
+# params): a new rating or exclusion recomputes the statistics, not every episode's features
+# (an episode's values change only with its arrays, which change its hash). Bounded: cleared
+# when it grows past _STORE_MAX entries (a published study holds about 10,000).
+_FEATURE_STORE: dict[tuple[Any, ...], FeatureValue] = {}
+_STORE_MAX = 200_000
+
+
 @contextmanager
 def _memoised() -> Iterator[None]:
     """Features and segmentations computed once per request: the episodes' arrays do not
-    change while their results are computed."""
+    change while their results are computed. Stored episodes' values are kept across
+    requests (``_FEATURE_STORE``)."""
     token = _FEATURE_MEMO.set({})
+    stored = _STORED_ARRAYS.set({})
     try:
         with memoised_segmentation():
             yield
     finally:
+        _STORED_ARRAYS.reset(stored)
         _FEATURE_MEMO.reset(token)
 
 
@@ -173,6 +191,13 @@ def _total(f: FeatureDef) -> FeatureDef:
         key = (f.id, id(arrays), params)
         if memo is not None and (hit := memo.get(key)) is not None and hit[0] is arrays:
             return hit[1]
+        known = _STORED_ARRAYS.get()
+        episode = known.get(id(arrays)) if known is not None else None
+        store_key = None
+        if episode is not None and episode[0] is arrays:
+            store_key = (episode[1], f.id, params)
+            if (kept := _FEATURE_STORE.get(store_key)) is not None:
+                return kept
         try:
             value = compute(arrays, params)
         except _DATA_ERRORS as e:
@@ -183,6 +208,10 @@ def _total(f: FeatureDef) -> FeatureDef:
             value = FeatureValue(None, f.unit, reason=why)
         if memo is not None:
             memo[key] = (arrays, value)
+        if store_key is not None:
+            if len(_FEATURE_STORE) >= _STORE_MAX:
+                _FEATURE_STORE.clear()
+            _FEATURE_STORE[store_key] = value
         return value
 
     return replace(f, compute=total)
