@@ -7,7 +7,8 @@ results (the page ``/studies/{id}/results`` and its JSON ``/api/studies/{id}/res
   study and form, so nothing is cached and every lazy import and template compile is paid);
 * **uncached**: a GET right after an audited change to the data (the cache is keyed by the
   latest event that can change a result, so this is every first visit after a rating, an
-  exclusion, an import), median and worst of ``--repeats``;
+  exclusion, an import), median and worst of ``--repeats``; the episodes' feature values are
+  kept across requests by content hash, so this recomputes the statistics, not the features;
 * **warm**: GETs of an unchanged database (answered from the results cache), median.
 
 Beside the uncached page the table gives the analysis alone (``study_results`` on an empty
@@ -158,7 +159,8 @@ def main(argv: list[str] | None = None) -> int:
                 )  # fmt: skip
                 rows.append(
                     _row(f"{name}: uncached, worst of {args.repeats}", max(uncached),
-                         max(analysis), "the analysis alone, worst")
+                         max(analysis), "the analysis alone, worst: its first run, which "
+                         "computes every episode's features")
                 )  # fmt: skip
                 _get_ms(client, path)
                 warm = [_get_ms(client, path) for _ in range(args.repeats * 4)]
