@@ -30,13 +30,15 @@ function render(v) {
   document.getElementById('status').textContent = v.status;
   // A skipped trial is finished but not done (it has no recording): counted apart.
   document.getElementById('progress').textContent = `${v.progress.completed} done, ${v.progress.skipped} skipped of ${v.progress.total} trials`;
-  document.getElementById('step-kind').textContent = v.step.kind;
+  // While an episode of the trial is being recorded the heading says so (not "record again").
+  const recording = v.step.recording_episode_id !== null && v.step.recording_episode_id !== undefined;
+  document.getElementById('step-kind').textContent = recording ? 'recording' : v.step.kind;
   document.getElementById('step-message').textContent = v.message;
   const t = v.step.trial;
   document.getElementById('instructions').innerHTML = t ?
     `<p><b>Experimenter:</b> ${t.experimenter_instructions}</p><p><b>Participant:</b> ${t.participant_instructions}</p>` : '';
   const k = v.step.kind;
-  const show = {consent: k === 'consent', record: ['instructions', 'record'].includes(k), stop: true,
+  const show = {consent: k === 'consent', record: ['instructions', 'record'].includes(k) && !recording, stop: true,
     open_rating: k === 'rating', open_questionnaire: k === 'done' && v.questionnaires.length > 0 && v.status !== 'completed', continue_after_break: k === 'break', finish: k === 'done' && v.status !== 'completed',
     pause: !['paused', 'done', 'ended'].includes(k), resume: k === 'paused', redo: !!v.redo_target,
     skip: !!t && !['paused', 'ended'].includes(k), end_early: !['ended'].includes(k) && v.status !== 'completed'};

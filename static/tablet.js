@@ -8,7 +8,6 @@ const token = document.body.dataset.token;
 const $ = (id) => document.getElementById(id);
 const SCREENS = ['locked', 'consent', 'instruction', 'form', 'questionnaire', 'q-done', 'saved', 'finished', 'unpaired'];
 const POLL_MS = 700;
-const UNPAIRED_POLL_MS = 5000;
 let screen = 'locked';
 let current = null;   // the rating on the form: {episode_id, item, change}
 let pending = null;   // {value, client_request_id, episode_id}
@@ -17,6 +16,15 @@ let failures = 0;
 let unpaired = false;
 
 function show(id) { screen = id; for (const s of SCREENS) $(s).hidden = s !== id; }
+// This device's own random id, sent with each poll: the session page warns when two devices use
+// one link. Kept in localStorage, so a reload on the same tablet stays one device.
+const DEVICE = (() => {
+  try {
+    let id = localStorage.getItem('tablet-device');
+    if (!id) { id = newId().slice(0, 32); localStorage.setItem('tablet-device', id); }
+    return id;
+  } catch (e) { return newId().slice(0, 32); }
+})();
 function newId() { return (crypto.randomUUID ? crypto.randomUUID() : String(Date.now()) + Math.random()).replace(/[^A-Za-z0-9_-]/g, ''); }
 function offline(down) {
   failures = down ? failures + 1 : 0;
@@ -53,10 +61,12 @@ async function poll() {
   // A server that accepts but never answers counts as unreachable too.
   const abort = new AbortController();
   const timer = setTimeout(() => abort.abort(), 5000);
-  try { r = await fetch(`/api/tablet/${token}/state`, {cache: 'no-store', signal: abort.signal}); }
+  try { r = await fetch(`/api/tablet/${token}/state`, {cache: 'no-store', signal: abort.signal, headers: {'X-Tablet-Device': DEVICE}}); }
   catch (e) { offline(true); return; }
   finally { clearTimeout(timer); }
-  if (r.status === 404) {
+  if (r.status === 404 || r.status === 410) {
+    // Told this link was revoked: it never works again (a new pairing is a new link), so the
+    // page stops asking.
     offline(false); unpaired = true; current = null; answered = null; show('unpaired'); return;
   }
   if (!r.ok) { offline(true); return; }
@@ -101,6 +111,7 @@ async function send() {
       }
       const err = await r.json().catch(() => ({detail: r.statusText}));
       const detail = r.status === 404 ? 'This tablet was unpaired; ask the experimenter for the new link.' : err.detail;
+      if (r.status === 404) { pending = null; current = null; unpaired = true; show('unpaired'); return; }
       const wasChange = current && current.change;
       pending = null;
       if (wasChange) {
@@ -203,6 +214,6 @@ document.addEventListener('click', (e) => {
 
 async function loop() {
   await poll();
-  setTimeout(loop, unpaired ? UNPAIRED_POLL_MS : POLL_MS);
+  if (!unpaired) setTimeout(loop, POLL_MS);
 }
 loop();

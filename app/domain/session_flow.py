@@ -406,6 +406,8 @@ class EpisodeFact:
     id: int
     excluded: bool = False
     incomplete: bool = False  # the recording stopped before its last step (controller killed)
+    # Being recorded now (started, not ended yet): not usable yet, and not a failed try either.
+    recording: bool = False
 
     @property
     def usable(self) -> bool:
@@ -491,11 +493,18 @@ class Step:
     section_position: int | None = None
     break_seconds: float | None = None
     resumes: StepKind | None = None
+    # The episode of ``trial`` being recorded now, if any, and whether an earlier try of the
+    # trial ended unusable (the recording is then a second one).
+    recording_episode_id: int | None = None
+    retried: bool = False
 
     @property
     def message(self) -> str:
         t = self.trial
         where = f"trial {t.section_position}.{t.trial_position} ({t.condition})" if t else ""
+        if self.recording_episode_id is not None and self.kind in ("instructions", "record"):
+            again = " again" if self.retried else ""
+            return f"Recording {where}{again}: episode {self.recording_episode_id} is running."
         text = {
             "consent": "Record the participant's consent.",
             "instructions": f"Show the instructions, then record {where}.",
@@ -516,6 +525,7 @@ class Step:
             "section_position": self.section_position,
             "break_seconds": self.break_seconds,
             "resumes": self.resumes,
+            "recording_episode_id": self.recording_episode_id,
             "message": self.message,
         }
 
@@ -543,7 +553,16 @@ def _pending(plan: SessionPlan, facts: SessionFacts) -> Step:
                 continue
             ep = tf.latest_usable
             if ep is None:
-                return Step("record" if tf.episodes else "instructions", trial=trial)
+                # The kinds as ever ("record" once an episode exists, also while it is being
+                # recorded); the message says "again" only after a try that ended unusable.
+                now = next((e.id for e in reversed(tf.episodes) if e.recording), None)
+                tried = any(not e.recording for e in tf.episodes)
+                return Step(
+                    "record" if tf.episodes else "instructions",
+                    trial=trial,
+                    recording_episode_id=now,
+                    retried=tried,
+                )
             return Step("rating", trial=trial, episode_id=ep.id)
         if section.break_after and section.position not in facts.breaks_taken:
             return Step(

@@ -32,7 +32,9 @@ from app.services.ratings import check_episode_in_session
 from app.storage import audit
 from app.storage.audit import as_utc
 from app.storage.db import Database
+from app.storage.estop import RESTARTED
 from app.storage.models import (
+    AuditEvent,
     BCModel,
     Demographics,
     Episode,
@@ -426,10 +428,19 @@ def _load(s: Session, session_id: int, planless_ok: bool = False) -> Loaded:
     ).all()
     trial_ids = {(sp, tp): tid for sp, tp, tid, _, _ in rows}
     by_trial: dict[int, list[flow.EpisodeFact]] = {tid: [] for tid in trial_ids.values()}
-    for ep in s.scalars(
-        select(Episode).where(Episode.trial_id.in_(list(trial_ids.values()))).order_by(Episode.id)
-    ):
-        by_trial[ep.trial_id].append(flow.EpisodeFact(ep.id, ep.excluded, ep.incomplete))
+    episodes = list(
+        s.scalars(
+            select(Episode)
+            .where(Episode.trial_id.in_(list(trial_ids.values())))
+            .order_by(Episode.id)
+        )
+    )
+    cut_off = _cut_off(s, session_id) if any(_unended(ep) for ep in episodes) else set()
+    for ep in episodes:
+        recording = _unended(ep) and ep.id not in cut_off and _within_recording(ep, cfg)
+        by_trial[ep.trial_id].append(
+            flow.EpisodeFact(ep.id, ep.excluded, ep.incomplete, recording=recording)
+        )
     rated = set(
         s.scalars(
             select(Rating.episode_id).where(
@@ -473,6 +484,33 @@ def _load(s: Session, session_id: int, planless_ok: bool = False) -> Loaded:
         finish_reason=state.get("finish_reason"),
     )
     return Loaded(study, sess, plan, facts, trial_ids)
+
+
+# How long after its nominal length an episode that never ended still counts as being
+# recorded (a stalled loop, a slow last flush); later, the controller was lost meanwhile.
+RECORDING_GRACE_S = 30.0
+
+
+def _unended(ep: Episode) -> bool:
+    """Started by the controller and not ended (yet): being recorded, or cut off."""
+    return ep.incomplete and ep.ended_at is None and (ep.source or "").startswith("controller")
+
+
+def _within_recording(ep: Episode, cfg: StudyConfig) -> bool:
+    age = (utcnow() - as_utc(ep.created_at)).total_seconds()
+    return age <= cfg.steps * cfg.step_period + RECORDING_GRACE_S
+
+
+def _cut_off(s: Session, session_id: int) -> set[int]:
+    """Episodes of the session a restarted controller reported unfinished (never recording)."""
+    out: set[int] = set()
+    for details in s.scalars(
+        select(AuditEvent.details).where(
+            AuditEvent.target == f"session:{session_id}", AuditEvent.action == RESTARTED
+        )
+    ):
+        out.update(int(e) for e in (details or {}).get("episodes_cut_off", []))
+    return out
 
 
 def session_view(db: Database, session_id: int) -> dict[str, Any]:

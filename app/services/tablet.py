@@ -24,8 +24,10 @@ from __future__ import annotations
 import base64
 import hashlib
 import hmac
+import re
 import secrets
 import threading
+import time
 from typing import Any
 
 from sqlalchemy import select, update
@@ -55,6 +57,11 @@ MOVED_ON = (
 SEEN_EVERY_S = 3.0
 # The indicator says "connected" while the last poll is at most this old.
 CONNECTED_WITHIN_S = 10.0
+# Two devices polling one link within this many seconds of now: the session page warns (a
+# second tablet or a phone opened the link; answers could come from either).
+TWO_DEVICES_WITHIN_S = 15.0
+# The devices remembered per link (the most recent ones).
+DEVICES_KEPT = 4
 
 
 def _digest(token: str) -> str:
@@ -127,7 +134,10 @@ def pairing_status(db: Database, session_id: int, secret: str) -> dict[str, Any]
             raise NotFound(f"session {session_id} not found")
         row = _live_token(s, session_id)
         if row is None:
-            return {"paired": False, "token": None, "last_seen_at": None, "answered_at": None}
+            return {
+                "paired": False, "token": None, "last_seen_at": None, "answered_at": None,
+                "devices": 0,
+            }  # fmt: skip
         token = _link_token(secret, row.link_nonce) if row.link_nonce else None
         if token is not None and _digest(token) != row.token_sha256:
             token = None  # issued under another secret key: it works but cannot be shown
@@ -145,6 +155,7 @@ def pairing_status(db: Database, session_id: int, secret: str) -> dict[str, Any]
             "token": token,
             "last_seen_at": as_utc(row.last_seen_at) if row.last_seen_at else None,
             "answered_at": as_utc(answered) if answered else None,
+            "devices": devices_polling(db, row.id),
         }
 
 
@@ -190,6 +201,35 @@ def _mark_seen(db: Database, token_id: int) -> None:
             )
     finally:
         _seen_writer.release()
+
+
+# Which devices polled each link and when, per database (in this process's memory: the
+# warning is about now, and a server restart forgets nothing that matters): the tablet page
+# sends a random id of its own with each poll (app.web.tablet, header X-Tablet-Device).
+_devices: dict[tuple[str, int], dict[str, float]] = {}
+_devices_guard = threading.Lock()
+_DEVICE_ID = re.compile(r"[A-Za-z0-9_-]{8,64}")
+
+
+def note_device(db: Database, token_id: int, device: str | None) -> None:
+    """A poll of link ``token_id`` from ``device`` (None: a client that sends no id)."""
+    if not device or not _DEVICE_ID.fullmatch(device):
+        return
+    now = time.monotonic()
+    with _devices_guard:
+        seen = _devices.setdefault((db.url, token_id), {})
+        seen[device] = now
+        if len(seen) > DEVICES_KEPT:
+            for old in sorted(seen, key=seen.__getitem__)[: len(seen) - DEVICES_KEPT]:
+                del seen[old]
+
+
+def devices_polling(db: Database, token_id: int, within_s: float = TWO_DEVICES_WITHIN_S) -> int:
+    """How many devices polled link ``token_id`` within the last ``within_s`` seconds."""
+    now = time.monotonic()
+    with _devices_guard:
+        seen = _devices.get((db.url, token_id), {})
+        return sum(1 for at in seen.values() if now - at <= within_s)
 
 
 def tablet_token(db: Database, token: str, seen: bool = False) -> tuple[int, int]:
@@ -326,7 +366,7 @@ def _guided_instruction(db: Database, session_id: int) -> str | None:
     return None
 
 
-def tablet_state(db: Database, token: str) -> dict[str, Any]:
+def tablet_state(db: Database, token: str, device: str | None = None) -> dict[str, Any]:
     """What the tablet shows now: the open questionnaire, else the open rating, else the
     answer just given (while it may be changed), else the guided trial's instruction, else the
     closing screen once the session is over, else a lock. Each poll counts as "seen".
@@ -337,6 +377,7 @@ def tablet_state(db: Database, token: str) -> dict[str, Any]:
     with db.read() as s:
         row = _token_row(s, token)
         sid, token_id, due = row.session_id, row.id, _seen_due(row)
+        note_device(db, token_id, device)
         out = _state_in(s, sid)
         if out is None:
             sess = s.get(StudySession, sid)

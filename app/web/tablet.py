@@ -18,7 +18,7 @@ from collections.abc import Callable, Coroutine
 from typing import Annotated, Any
 
 import segno
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, Header, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.routing import APIRoute
@@ -132,11 +132,22 @@ def tablet_page(request: Request, token: str, db: DbDep) -> HTMLResponse:
     return templates.TemplateResponse(request, "tablet.html", {"token": token, **text})
 
 
+# The tablet page's own random id (static/tablet.js), so that two devices on one link show.
+DeviceHeader = Annotated[
+    str | None,
+    Header(
+        alias="X-Tablet-Device",
+        description="a random id the tablet page keeps for itself (8-64 of A-Z a-z 0-9 _ -; "
+        "another value is ignored, never refused: the poll must not fail for it)",
+    ),
+]
+
+
 @router.get(
     "/api/tablet/{token}/state", response_model=TabletState, responses={404: {"model": ErrorOut}}
 )
-def tablet_state(token: str, db: DbDep) -> dict[str, Any]:
-    return tablets.tablet_state(db, token)
+def tablet_state(token: str, db: DbDep, device: DeviceHeader = None) -> dict[str, Any]:
+    return tablets.tablet_state(db, token, device)
 
 
 # Both answers carry the stored rating: 201 when this request stored it, 200 for a retry.
@@ -199,6 +210,10 @@ class TabletStatus(BaseModel):
     seen_ago_s: float | None = Field(None, description="seconds since that poll")
     connected: bool = Field(False, description="it polled within the last few seconds")
     answered_at: str | None = Field(None, description="its latest answer (UTC)")
+    devices: int = Field(
+        0, description="devices that polled the link in the last few seconds (by the page's id)"
+    )
+    two_devices: bool = Field(False, description="more than one device is using the link now")
     indicator: str = Field(description="the indicator's words, as the session page shows them")
 
 
@@ -247,6 +262,9 @@ def _link(request: Request, token: str) -> str:
     return f"{base}/t/{token}"
 
 
+TWO_DEVICES = "two devices are using this tablet link"
+
+
 def _ago(seconds: float) -> str:
     s = int(seconds)
     return f"{s} s ago" if s < 120 else f"{s // 60} min ago"
@@ -275,6 +293,11 @@ def tablet_status(request: Request, session_id: int, db: DbDep, user: UserDep) -
         words = f"tablet last seen {_ago(ago)}"
     if answered is not None:
         words += f" · answered {_ago((now - answered).total_seconds())}"
+    two = st["devices"] > 1
+    if two:
+        words += (
+            f" · {TWO_DEVICES} (pair again and open the new link on the participant's tablet only)"
+        )
     url = _link(request, st["token"]) if st["token"] else None
     if url is None:
         words += " · this link cannot be shown again: pair again for a new one"
@@ -287,6 +310,8 @@ def tablet_status(request: Request, session_id: int, db: DbDep, user: UserDep) -
         "seen_ago_s": round(ago, 1) if ago is not None else None,
         "connected": connected,
         "answered_at": answered.isoformat() if answered else None,
+        "devices": st["devices"],
+        "two_devices": two,
         "indicator": words,
     }
 
