@@ -36,7 +36,11 @@ EXTRA_RECORDING_FILES: dict[str, tuple[int, str]] = {
     "puppet_commands.csv": (6, "command"),
     "performer_actions.csv": (6, "performer_joints"),
 }
-OUTCOME_FILES = (RATINGS_FILE, QUESTIONNAIRE_FILE, EPISODES_FILE, *EXTRA_RECORDING_FILES)
+# The answers a participant changed (replaced by a later row), beside the ones that count.
+REPLACED = {RATINGS_FILE: "ratings_replaced.csv", QUESTIONNAIRE_FILE: "questionnaire_replaced.csv"}
+OUTCOME_FILES = (
+    RATINGS_FILE, QUESTIONNAIRE_FILE, EPISODES_FILE, *REPLACED.values(), *EXTRA_RECORDING_FILES,
+)  # fmt: skip
 # A step at which a measurement was not taken (the pose tracker lost the person) is a row of
 # ``nan``: the published data has none, but a recording made here can.
 MISSING_ROW_FIELDS = ("observation", "human_hand")

@@ -66,13 +66,17 @@ COLUMN_NAMES = {
 }
 OPTIONAL_JOINT_ARRAYS = ("command", "performer_joints")
 # The published layout's outcome files (README: "The published export").
+# ``supersedes_request_id``: the client request id of the answer a changed answer replaced;
+# the replaced answers themselves are in the ``*_replaced.csv`` file beside (fmt.REPLACED).
 PUBLISHED_RATING_COLUMNS = [
     "episode_index", "condition", "item", "value", "scale_min", "scale_max", "submitted_at",
     "source", "source_ref", "client_request_id", "episode_excluded", "participant",
+    "supersedes_request_id",
 ]  # fmt: skip
 PUBLISHED_ANSWER_COLUMNS = [
     "block", "item", "item_version", "reversed", "value", "scale_min", "scale_max",
     "submitted_at", "source", "source_ref", "client_request_id", "participant",
+    "supersedes_request_id",
 ]  # fmt: skip
 
 
@@ -372,6 +376,7 @@ def _recording_folder(
     folder: str,
     eps: list[EpisodeInfo],
     ratings: Mapping[int, list[outcomes.RatingRow]],
+    crids: Mapping[int | None, str],
     reasons: Mapping[int, str] | None = None,
 ) -> Iterator[bytes]:
     """The five recording files of ``eps``, the platform's episodes.csv naming each episode,
@@ -408,16 +413,24 @@ def _recording_folder(
         rows=len(sidecar),
     )
     rows = [
-        {**r.to_dict(), "episode_index": i}
+        {**r.to_dict(), "episode_index": i, "supersedes_request_id": crids.get(r.supersedes_id)}
         for i, e in enumerate(eps)
         for r in ratings.get(e.id, [])
     ]
-    if rows:
-        yield z.add(
-            f"{folder}/{fmt.RATINGS_FILE}",
-            _table_bytes(PUBLISHED_RATING_COLUMNS, rows),
-            rows=len(rows),
-        )
+    yield from _outcome_files(z, folder, fmt.RATINGS_FILE, PUBLISHED_RATING_COLUMNS, rows)
+
+
+def _outcome_files(
+    z: _Zip, folder: str, name: str, columns: list[str], rows: list[dict[str, Any]]
+) -> Iterator[bytes]:
+    """The answers that count in ``name`` (one per rating, as the layout has it) and the ones
+    a changed answer replaced in its ``*_replaced.csv`` twin."""
+    for file, part in (
+        (name, [r for r in rows if r["superseded_by"] is None]),
+        (fmt.REPLACED[name], [r for r in rows if r["superseded_by"] is not None]),
+    ):
+        if part:
+            yield z.add(f"{folder}/{file}", _table_bytes(columns, part), rows=len(part))
 
 
 def _participant_rows(s: Session, study_id: int) -> list[dict[str, Any]]:
@@ -463,16 +476,20 @@ def _published(
         folders[_folder(root, kind, info, numbers[info.participant_id])].append(info)
     with db.read() as s:
         ratings: dict[int, list[outcomes.RatingRow]] = defaultdict(list)
-        # The published layout has one answer per rating: a changed answer's latest row.
-        for r in outcomes.effective(outcomes.rating_rows(s, study_id)):
+        # The published layout has one answer per rating, a changed answer's latest row; the
+        # rows it replaced go beside it (_outcome_files).
+        crids: dict[int | None, str] = {}
+        for r in outcomes.rating_rows(s, study_id):
             ratings[r.episode_id].append(r)
+            crids[r.rating_id] = r.client_request_id
         answers: dict[str, list[outcomes.AnswerRow]] = defaultdict(list)
-        for a in outcomes.effective(outcomes.answer_rows(s, study_id)):
+        for a in outcomes.answer_rows(s, study_id):
             answers[a.participant].append(a)
+            crids[a.rating_id] = a.client_request_id
     subject_folder: dict[str, str] = {}
     for folder, eps in sorted(folders.items()):
         eps.sort(key=lambda x: (x.section_position, x.trial_position, x.id))
-        yield from _recording_folder(db, z, folder, eps, ratings)
+        yield from _recording_folder(db, z, folder, eps, ratings, crids)
         code = eps[0].participant_code
         # RBF and evaluation folders sit in the subject's folder; HBF ones are the subject's.
         subject_folder.setdefault(
@@ -480,12 +497,17 @@ def _published(
         )
     if left:
         reasons = {i.id: why for i, why in left}
-        yield from _recording_folder(db, z, LEFT_OUT_FOLDER, [i for i, _ in left], ratings, reasons)
+        yield from _recording_folder(
+            db, z, LEFT_OUT_FOLDER, [i for i, _ in left], ratings, crids, reasons
+        )
     for code, code_answers in sorted(answers.items()):
         # A participant with no recording in the layout keeps the answers at the root.
         where = subject_folder.get(code, f"{LEFT_OUT_FOLDER}/{code}")
-        data = _table_bytes(PUBLISHED_ANSWER_COLUMNS, [a.to_dict() for a in code_answers])
-        yield z.add(f"{where}/{fmt.QUESTIONNAIRE_FILE}", data, rows=len(code_answers))
+        rows = [
+            {**a.to_dict(), "supersedes_request_id": crids.get(a.supersedes_id)}
+            for a in code_answers
+        ]
+        yield from _outcome_files(z, where, fmt.QUESTIONNAIRE_FILE, PUBLISHED_ANSWER_COLUMNS, rows)
     for name, order_rows in _order_lists(kind, plans, numbers, config).items():
         text = fmt.format_int_table(order_rows).encode()
         yield z.add(f"{root}/{name}.csv", text, rows=len(order_rows))
@@ -658,14 +680,17 @@ def _csv(db: Database, study: dict[str, Any], opts: ExportOptions) -> Iterator[b
             t = cast(np.ndarray, arrays["t"])  # every step has its index
             n = len(t)
             timings = repo.load_step_timings(s, [info.id])[info.id]
+            # An array missing at some step is absent as a whole for the analyses; its
+            # steps that have it keep their cells here (empty where it is missing).
+            by_step = _per_step(s, info, arrays, n)
             for i in range(n):
                 cells = [*meta, int(t[i])]
                 ts = arrays["timestamp"]
                 cells.append("" if ts is None else repr(float(ts[i])))
                 for f in ("observation", "human_hand", "joints", "robot_hand", "robot_ori"):
-                    cells += _cells(arrays[f], i, len(COLUMN_NAMES[f]))
+                    cells += _cells(by_step[f], i, len(COLUMN_NAMES[f]))
                 for f in OPTIONAL_JOINT_ARRAYS:
-                    cells += _cells(arrays[f], i, 6)
+                    cells += _cells(by_step[f], i, 6)
                 row_timing = timings[i] if i < len(timings) else None
                 cells += [
                     ""
@@ -865,6 +890,36 @@ def _demographics(s: Session, study_id: int) -> list[dict[str, Any]]:
 
 
 def _cells(arr: np.ndarray | None, i: int, width: int) -> list[str]:
-    if arr is None:
+    if arr is None or np.isnan(arr[i]).all():
         return [""] * width
     return [repr(float(v)) for v in arr[i]]
+
+
+_CSV_ARRAYS = ("observation", "human_hand", "joints", "robot_hand", "robot_ori",
+               *OPTIONAL_JOINT_ARRAYS)  # fmt: skip
+
+
+def _per_step(
+    s: Session, info: EpisodeInfo, arrays: Mapping[str, np.ndarray | None], n: int
+) -> dict[str, np.ndarray | None]:
+    """Each array with a row per step, NaN where a step lacks it; None if no step has it."""
+    out = {f: arrays[f] for f in _CSV_ARRAYS}
+    absent = [f for f in _CSV_ARRAYS if out[f] is None]
+    if not absent or n == 0:
+        return out
+    rows = s.execute(
+        select(Step.t, *(getattr(Step, f) for f in absent))
+        .where(Step.episode_id == info.id)
+        .order_by(Step.t)
+    ).all()
+    for j, f in enumerate(absent, start=1):
+        cells = [(r[0], r[j]) for r in rows if r[j] is not None]
+        if not cells:
+            continue  # never recorded (an imported episode's commands): empty cells
+        width = len(cells[0][1])
+        arr = np.full((n, width), np.nan)
+        for t, cell in cells:
+            if 0 <= t < n:
+                arr[t] = np.asarray(cell, dtype=np.float64)
+        out[f] = arr
+    return out

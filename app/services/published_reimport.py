@@ -150,17 +150,19 @@ def import_published_export(
         key=lambda f: (f == LEFT_OUT_FOLDER, f),
     )
     read = [(f, *_folder(zf, f)) for f in folders]
-    ratings = {
-        f: _rows(zf, f"{f}/{fmt.RATINGS_FILE}")
-        for f in folders
-        if f"{f}/{fmt.RATINGS_FILE}" in names
-    }
-    answers = [r for n in names if n.endswith("/" + fmt.QUESTIONNAIRE_FILE) for r in _rows(zf, n)]
+    # (folder, file, row): a changed answer's replaced rows first, as they were given.
+    outcome: list[tuple[str | None, str, dict[str, str]]] = []
+    for base in (fmt.REPLACED[fmt.RATINGS_FILE], fmt.RATINGS_FILE):
+        outcome += [(f, base, r) for f in folders if f"{f}/{base}" in names
+                    for r in _rows(zf, f"{f}/{base}")]  # fmt: skip
+    for base in (fmt.REPLACED[fmt.QUESTIONNAIRE_FILE], fmt.QUESTIONNAIRE_FILE):
+        outcome += [(None, base, r) for n in names if n.endswith("/" + base)
+                    for r in _rows(zf, n)]  # fmt: skip
     participants = _rows(zf, PARTICIPANTS_FILE)
     source = study.get("source") or (
         f"export:{manifest['study']['id']}:{manifest['audit']['head_hash'][:16]}"
     )
-    n_steps = n_ratings = 0
+    n_steps = 0
     with db.write() as s:
         if s.scalar(select(Study.id).where(Study.source == source)) is not None:
             raise ReimportError(f"this export is already imported (study source {source!r})")
@@ -240,13 +242,27 @@ def import_published_export(
             if n:
                 s.execute(insert(Step), _step_rows(ep.id, arr, n))
                 n_steps += n
-        for folder, rows in ratings.items():
-            for r in rows:
-                ep = by_folder[(folder, int(r["episode_index"]))]
-                _add_rating(s, sessions, r, ep.id, f"{folder}/{fmt.RATINGS_FILE}")
-                n_ratings += 1
-        for r in answers:
-            _add_rating(s, sessions, r, None, fmt.QUESTIONNAIRE_FILE)
+        added: dict[str, tuple[Rating, str | None]] = {}
+        for where_folder, base, r in outcome:
+            where = f"{where_folder}/{base}" if where_folder else base
+            ep_id = (
+                None
+                if where_folder is None
+                else by_folder[(where_folder, int(r["episode_index"]))].id
+            )
+            added[r["client_request_id"]] = (
+                _add_rating(s, sessions, r, ep_id, where),
+                _text(r.get("supersedes_request_id")),
+            )
+        for crid, (rating, replaced) in added.items():
+            if replaced is not None:
+                if replaced not in added:
+                    raise ReimportError(
+                        f"answer {crid} replaced {replaced}, which is not in the export"
+                    )
+                rating.supersedes_id = added[replaced][0].id
+        n_ratings = sum(f is not None for f, _, _ in outcome)
+        n_answers = len(outcome) - n_ratings
         audit.record(
             s,
             actor,
@@ -256,24 +272,24 @@ def import_published_export(
              "from_head": manifest.get("audit", {}).get("head_hash")},
         )  # fmt: skip
         log.info("published export %s imported as study %s by %s", name, st.id, actor)
-        return st.id, len(sessions), n_episodes, n_steps, n_ratings, len(answers)
+        return st.id, len(sessions), n_episodes, n_steps, n_ratings, n_answers
 
 
 def _add_rating(
     s: Any, sessions: dict[str, StudySession], r: dict[str, str], episode_id: int | None, where: str
-) -> None:
+) -> Rating:
     crid = r["client_request_id"]
     if s.scalar(select(Rating.id).where(Rating.client_request_id == crid)):
         raise ReimportError(f"{where}: client request id {crid} already exists here")
     code = _cell(r["participant"])
     if code not in sessions:
         raise ReimportError(f"{where}: participant {code} is not in {PARTICIPANTS_FILE}")
-    s.add(
-        Rating(
-            session_id=sessions[code].id, episode_id=episode_id, item=_cell(r["item"]),
-            value=int(r["value"]), scale_min=int(r["scale_min"]), scale_max=int(r["scale_max"]),
-            client_request_id=crid, created_at=_dt(r["submitted_at"]),
-            source=r["source"] or "import", source_ref=_text(_cell(r["source_ref"])),
-        )
+    rating = Rating(
+        session_id=sessions[code].id, episode_id=episode_id, item=_cell(r["item"]),
+        value=int(r["value"]), scale_min=int(r["scale_min"]), scale_max=int(r["scale_max"]),
+        client_request_id=crid, created_at=_dt(r["submitted_at"]),
+        source=r["source"] or "import", source_ref=_text(_cell(r["source_ref"])),
     )  # fmt: skip
+    s.add(rating)
     s.flush()
+    return rating

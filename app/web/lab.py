@@ -57,13 +57,20 @@ def import_form(request: Request, user: UserDep) -> HTMLResponse:
     return _import_page(request)
 
 
-def _csv_export(path: Path) -> bool:
-    """A zip whose manifest says it is this platform's csv export (else: published layout)."""
+def _platform_export(path: Path) -> bool:
+    """A zip whose manifest says it is this platform's csv export, or its published export
+    with the study beside it (else: the published layout, imported as a data set)."""
     try:
         with zipfile.ZipFile(path) as zf:
-            return bool(json.loads(zf.read("manifest.json")).get("format") == "csv")
+            fmt = json.loads(zf.read("manifest.json")).get("format")
+            return bool(fmt == "csv" or (fmt == "published" and "study.json" in zf.namelist()))
     except (OSError, zipfile.BadZipFile, KeyError, json.JSONDecodeError, AttributeError):
         return False
+
+
+def _export_format(path: Path) -> str:
+    with zipfile.ZipFile(path) as zf:
+        return str(json.loads(zf.read("manifest.json"))["format"])
 
 
 @router.post("/import", response_class=HTMLResponse, max_body_size=archive.MAX_UPLOAD_BYTES)
@@ -81,10 +88,10 @@ def import_upload(
         if upload.stat().st_size == 0:
             return _import_page(request, error="No file was chosen (or it is empty).")
         try:
-            if _csv_export(upload):
+            if _platform_export(upload):
                 c = import_csv_export(db, upload, actor=user.username)
                 result = {
-                    "kind": "csv export",
+                    "kind": f"{_export_format(upload)} export",
                     "file": name,
                     "studies": [c.study_id],
                     "lines": [
