@@ -222,7 +222,7 @@ def test_the_controller_lost_mid_recording_and_restarted(imported_db, tmp_path):
         back = next(e for e in tl if e.what == "controller restarted" and not e.detail)
         assert back.duration_s is not None  # how long the controller was out of reach
         ep_item = next(e for e in tl if e.what == "episode recorded")
-        assert "cut off" in ep_item.detail
+        assert "cut off: the controller was lost (incomplete)" in ep_item.detail
 
         row = _sessions_csv(exp, study_id)["sessions"][str(sid)]
         assert row["controller_losses"] == "1"

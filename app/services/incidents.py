@@ -141,6 +141,13 @@ def controller_lost(
     """The controller could not be reached while ``session_id`` runs: audited once per loss
     (the page's stream retries every few seconds). True when this call recorded it."""
     boot_id = boot_id or _seen_boot.get((db.url, session_id))
+    with db.read() as s:
+        # The page's stream retries every few seconds while the controller is down: a read,
+        # not a write (the database's write lock), answers all but the first.
+        sess = s.get(StudySession, session_id)
+        last = _last_reach(s, session_id)
+        if sess is None or sess.status not in LIVE_STATUSES or (last and last.action == LOST):
+            return False
     with db.write() as s:
         sess = s.get(StudySession, session_id)
         if sess is None or sess.status not in LIVE_STATUSES:

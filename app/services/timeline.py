@@ -107,7 +107,7 @@ def _detail(action: str, details: dict[str, Any]) -> str:
 
 
 def _episode_item(
-    ep: Episode, sec_pos: int, condition: str, trial_pos: int
+    ep: Episode, sec_pos: int, condition: str, trial_pos: int, cut_off: set[int]
 ) -> tuple[datetime, str, str, float | None]:
     start = as_utc(ep.created_at)
     end = as_utc(ep.ended_at) if ep.ended_at else None
@@ -122,6 +122,8 @@ def _episode_item(
         # own ones have none while recording, or when the controller was lost meanwhile.
         if ep.source and not ep.source.startswith("controller"):
             notes.append("imported")
+        elif ep.id in cut_off:
+            notes.append("cut off: the controller was lost (incomplete)")
         elif ep.incomplete:
             notes.append("still recording, or cut off (incomplete)")
     length = (end - start).total_seconds() if end else ep.n_steps * ep.step_period or None
@@ -150,8 +152,17 @@ def session_timeline(db: Database, session_id: int) -> Timeline:
         sess = s.get(StudySession, session_id)
         if sess is None:
             raise NotFound(f"session {session_id} not found")
+        # The episodes a restarted controller reported unfinished (app.storage.estop).
+        cut_off: set[int] = set()
+        for d in s.scalars(
+            select(AuditEvent.details).where(
+                AuditEvent.target == f"session:{session_id}",
+                AuditEvent.action == "controller_restarted",
+            )
+        ):
+            cut_off.update(int(e) for e in (d or {}).get("episodes_cut_off", []))
         episodes = {
-            ep.id: _episode_item(ep, sec_pos, condition, trial_pos)
+            ep.id: _episode_item(ep, sec_pos, condition, trial_pos, cut_off)
             for ep, sec_pos, condition, trial_pos in s.execute(
                 select(Episode, Section.position, Section.condition, Trial.position)
                 .join(Trial, Trial.id == Episode.trial_id)
