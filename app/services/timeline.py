@@ -97,6 +97,9 @@ class Timeline:
 
 
 def _detail(action: str, details: dict[str, Any]) -> str:
+    if action == "tablet_revoked":
+        n = int(details.get("n") or 0)
+        return f"{n} link{'s' if n != 1 else ''} revoked: that tablet can no longer rate"
     # Every action carries the rating item's default; it means something only when opening one.
     keep = {
         k: v
