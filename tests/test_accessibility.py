@@ -253,13 +253,18 @@ def test_a_session_on_the_tablet_and_the_runner(stack, browser):
             axe.check(tablet, "tablet: questionnaire item")
             axe.check(desk, "runner: questionnaire open")
             state = c.get(f"/api/tablet/{token}/state").json()
-            for block in state["questionnaire"]:
-                for it in block["items"]:
-                    r = c.post(
-                        f"/api/tablet/{token}/answers",
-                        json={"item": it["id"], "value": 3, "client_request_id": uuid.uuid4().hex},
-                    )
-                    assert r.status_code in (200, 201), r.text
+            n_items = sum(len(block["items"]) for block in state["questionnaire"])
+            # Answered on the tablet, as the participant does: the Back button after the
+            # first item, the done screen after the last.
+            tablet.locator('.q-choice[data-value="3"]').click()
+            expect(tablet.locator("#q-progress")).to_have_text(f"2 / {n_items}")
+            expect(tablet.locator("#q-back")).to_be_visible()
+            axe.check(tablet, "tablet: questionnaire item with Back")
+            for i in range(2, n_items + 1):
+                expect(tablet.locator("#q-progress")).to_have_text(f"{i} / {n_items}")
+                tablet.locator('.q-choice[data-value="3"]').click()
+            _screen(tablet, "q-done")
+            axe.check(tablet, "tablet: questionnaire done")
             r = c.post(f"/api/sessions/{sid}/actions", json={"kind": "finish"})
             assert r.status_code == 200, r.text
             _screen(tablet, "finished")
