@@ -819,7 +819,7 @@ def print_report(report: SoakReport, log: Callable[[str], None] = print) -> None
         f"lab-day soak on {report.backend}: {c['participants']} participants per template, "
         f"day {f.get('day_s')} s, wall {f.get('wall_s')} s"
     )
-    log(f"  {'template':<20} {'sessions (end: n)':<52} {'episodes':>8}")
+    log(f"  {'template':<20} {'sessions (end: n)':<52} {'study':>8}")
     for kind in KINDS:
         sess = ", ".join(f"{k}: {v}" for k, v in f.get("sessions", {}).get(kind, {}).items())
         n = f.get("studies", {}).get(kind, {})
