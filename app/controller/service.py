@@ -182,6 +182,11 @@ class Controller:
         # Each recorded normal episode's prior entry, computed once (app.controller.diversion_prior).
         self._reference_cache: dict = {}
         self._health: tuple[float, dict[str, Any]] | None = None
+        # A BC episode's start loads its policy, and the first load in a process imports torch
+        # (2.6-2.8 s measured here): imported now, off the request path, so that the first BC
+        # recording of a lab day answers the web server as fast as the others (make soak found
+        # it timing out on a busy machine).
+        threading.Thread(target=_import_bc, name="bc-import", daemon=True).start()
         self.loop.go_home()
 
     def _robots(
@@ -672,6 +677,13 @@ def create_app(controller: Controller, secret: str, app_url: str) -> FastAPI:
         await browser_camera.serve_websocket(websocket, controller.browser_camera)
 
     return app
+
+
+def _import_bc() -> None:
+    try:
+        import app.bc.store  # noqa: F401
+    except Exception:  # a broken torch install shows when a BC episode starts, in words
+        log.warning("BC modules could not be imported in advance", exc_info=True)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -390,6 +390,9 @@ def _unreachable(request: Request, e: httpx.HTTPError) -> HTTPException:
     return HTTPException(502, f"controller unreachable at {_controller(request)}: {e}")
 
 
+RECORD_TIMEOUT_S = 20.0
+
+
 @router.post(
     "/api/sessions/{session_id}/record",
     tags=["api"],
@@ -400,7 +403,16 @@ def record(request: Request, session_id: int, db: DbDep, user: UserDep) -> dict[
     access.require_session(db, user, session_id, "experimenter")
     req = runner.recording_request(db, session_id, recording.replay_episode(db))
     try:
-        r = _client(request).post("/episodes", req, timeout=5)
+        # An episode start writes its row (behind SQLite's write lock on a busy day) and may
+        # load a BC policy: it gets longer than the other commands.
+        r = _client(request).post("/episodes", req, timeout=RECORD_TIMEOUT_S)
+    except httpx.TimeoutException:
+        raise HTTPException(
+            502,
+            f"the controller did not answer within {RECORD_TIMEOUT_S:.0f} s: the episode may "
+            "have started; wait for the robot panel to show the controller idle before "
+            "recording again",
+        ) from None
     except httpx.HTTPError as e:
         raise _unreachable(request, e) from None
     if r.status_code != 200:

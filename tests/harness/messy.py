@@ -169,21 +169,10 @@ class Walker:
 
     def start_recording(self) -> int:
         _idle(self.exp)
-        before = self.episode_ids()
-        r = self.exp.post(f"/api/sessions/{self.sid}/record")
-        for _ in range(3):
-            if not (r.status_code == 502 and "timed out" in r.text) and not (
-                r.status_code == 409 and "is running" in r.text
-            ):
-                break
-            # The experimenter's second click after a slow answer (a loaded machine): the
-            # first click may have started the episode; it must not start a second one.
-            _idle(self.exp)
-            new = self.episode_ids() - before
-            if new:
-                return max(new)
-            r = self.exp.post(f"/api/sessions/{self.sid}/record")
-        return int(_ok(r)["episode_id"])
+        # One click: a start that loads a BC policy or waits for SQLite's write lock is still
+        # answered (the first BC recording of a controller process once timed out, with the
+        # episode started anyway).
+        return int(_ok(self.exp.post(f"/api/sessions/{self.sid}/record"))["episode_id"])
 
     def episode_ids(self) -> set[int]:
         q = f"study={self.study_id}&participant={self.code}&page_size=500"
