@@ -182,11 +182,6 @@ class Controller:
         # Each recorded normal episode's prior entry, computed once (app.controller.diversion_prior).
         self._reference_cache: dict = {}
         self._health: tuple[float, dict[str, Any]] | None = None
-        # A BC episode's start loads its policy, and the first load in a process imports torch
-        # (2.6-2.8 s measured here): imported now, off the request path, so that the first BC
-        # recording of a lab day answers the web server as fast as the others (make soak found
-        # it timing out on a busy machine).
-        threading.Thread(target=_import_bc, name="bc-import", daemon=True).start()
         self.loop.go_home()
 
     def _robots(
@@ -293,6 +288,11 @@ class Controller:
         return pose, performer
 
     def _load_policy(self, model_id: int):
+        # The first load in a process imports torch (2.6-2.8 s measured here), so the first BC
+        # start of a controller answers slower than the others; the web server waits for it
+        # (app.web.runner.RECORD_TIMEOUT_S). Importing it in a thread at start instead took
+        # the interpreter from the pose thread and the loop: an episode started then lost
+        # poses and ran late (tests/test_tracking_fit.py in CI).
         from app.bc.store import load_model
 
         return load_model(self.db, model_id)
@@ -677,13 +677,6 @@ def create_app(controller: Controller, secret: str, app_url: str) -> FastAPI:
         await browser_camera.serve_websocket(websocket, controller.browser_camera)
 
     return app
-
-
-def _import_bc() -> None:
-    try:
-        import app.bc.store  # noqa: F401
-    except Exception:  # a broken torch install shows when a BC episode starts, in words
-        log.warning("BC modules could not be imported in advance", exc_info=True)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -444,7 +444,7 @@ def _participant_rows(s: Session, study_id: int) -> list[dict[str, Any]]:
         {"participant": p.code, "participant_excluded": p.excluded,
          "participant_excluded_reason": p.excluded_reason, "session_status": sess.status,
          "participant_index": sess.participant_index, "consent_version": sess.consent_version}
-        for p, sess in s.execute(q).tuples()
+        for p, sess in s.execute(q)
     ]  # fmt: skip
 
 

@@ -404,7 +404,8 @@ def record(request: Request, session_id: int, db: DbDep, user: UserDep) -> dict[
     req = runner.recording_request(db, session_id, recording.replay_episode(db))
     try:
         # An episode start writes its row (behind SQLite's write lock on a busy day) and may
-        # load a BC policy: it gets longer than the other commands.
+        # load a BC policy, the first one importing torch: it gets longer than the other
+        # commands (make soak: 5 s timed out on 9 of 10 fresh controllers, the episode started).
         r = _client(request).post("/episodes", req, timeout=RECORD_TIMEOUT_S)
     except httpx.TimeoutException:
         raise HTTPException(
