@@ -159,8 +159,12 @@ def test_the_controller_live_page_rounds_its_numbers(stack, page):
     page.locator("#estop").click()
     expect(page.locator("#status")).to_contain_text("E-STOP ENGAGED")
     expect(page.locator("#status")).to_have_class("estopped")
+    # The release asks first (the robot moves again): accepted, it releases.
+    asked: list[str] = []
+    page.once("dialog", lambda d: (asked.append(d.message), d.accept()))
     page.locator("#release").click()
     expect(page.locator("#status")).not_to_contain_text("E-STOP")
+    assert asked and "Release the emergency stop?" in asked[0], asked
 
 
 # -- item 6: errors in words --------------------------------------------------------------------
