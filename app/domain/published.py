@@ -30,6 +30,10 @@ QUESTIONNAIRE_FILE = "questionnaire.csv"
 # condition, exclusion), so that a study with redos, skips or an early end reads back as it
 # was; the authors' order lists alone cannot say which run of a factor a lone episode is.
 EPISODES_FILE = "episodes.csv"
+# At the root of the platform's published export: the recordings the authors' folders have no
+# place for (a redo's earlier take, e-stopped and cut-off episodes), and each participant's row.
+LEFT_OUT_FOLDER = "left_out"
+PARTICIPANTS_FILE = "participants.csv"
 # The platform's recordings hold two joint arrays the authors' files do not: what the puppet
 # was commanded, and the performer's joints when the puppet diverged from them (diversion runs).
 EXTRA_RECORDING_FILES: dict[str, tuple[int, str]] = {

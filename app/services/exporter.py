@@ -309,8 +309,8 @@ PUBLISHED_PARTICIPANT_COLUMNS = [
     "participant", "participant_excluded", "participant_excluded_reason", "session_status",
     "participant_index", "consent_version",
 ]  # fmt: skip
-LEFT_OUT_FOLDER = "left_out"
-PARTICIPANTS_FILE = "participants.csv"
+LEFT_OUT_FOLDER = fmt.LEFT_OUT_FOLDER
+PARTICIPANTS_FILE = fmt.PARTICIPANTS_FILE
 
 
 def _one_per_trial(

@@ -47,8 +47,8 @@ from app.storage.models import (
 
 log = logging.getLogger(__name__)
 
-LEFT_OUT_FOLDER = "left_out"
-PARTICIPANTS_FILE = "participants.csv"
+LEFT_OUT_FOLDER = fmt.LEFT_OUT_FOLDER
+PARTICIPANTS_FILE = fmt.PARTICIPANTS_FILE
 
 
 class ReimportError(Invalid):
